@@ -1,0 +1,262 @@
+"""SMPL-X backend through the ``smplx`` package, with model files the user supplies.
+
+``--body-model-dir D`` must contain ``SMPLX_<GENDER>.npz`` (or ``.pkl``), directly or in
+``D/smplx/``.  Optional, next to it: the X-Avatar part-label file
+``non_watertight_<gender>_vertex_labels.pkl`` (keys body, face, left_hand, right_hand,
+eyes_mouth → vertex indices); without it, labels are derived from the skinning weights (see
+:func:`labels_from_weights`).
+
+Hand poses follow the X-Humans files: 45-D axis-angle relative to the SMPL-X hand mean
+(``flat_hand_mean=False``), so the canonical flat hand is ``-hands_mean``.
+"""
+
+import contextlib
+import io
+import logging
+import pickle
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from xavatar.body.base import BodyModel, BodyParams
+from xavatar.body.parts import SMPLX_BONE_GROUPS, PartLabel
+from xavatar.errors import BodyModelError
+
+log = logging.getLogger(__name__)
+
+N_JOINTS = 55
+N_BETAS = 10
+N_EXPRESSION = 10
+#: name → (expected shape with None for "any", as in the official SMPL-X v1.1 files)
+REQUIRED_ARRAYS: dict[str, tuple[int | None, ...]] = {
+    "v_template": (None, 3),
+    "f": (None, 3),
+    "J_regressor": (N_JOINTS, None),
+    "weights": (None, N_JOINTS),
+    "kintree_table": (2, N_JOINTS),
+    "shapedirs": (None, 3, None),
+    "posedirs": (None, 3, 9 * (N_JOINTS - 1)),
+    "hands_componentsl": (45, 45),
+    "hands_componentsr": (45, 45),
+    "hands_meanl": (45,),
+    "hands_meanr": (45,),
+    "lmk_faces_idx": (None,),
+    "lmk_bary_coords": (None, 3),
+}
+GENDERS = ("neutral", "male", "female")
+
+
+def find_smplx_file(body_model_dir: str | Path | None, gender: str = "neutral") -> Path:
+    """Locate the SMPL-X model file, or raise a one-line :class:`BodyModelError`."""
+    if body_model_dir is None:
+        raise BodyModelError(
+            "SMPL-X needs --body-model-dir pointing at the folder with SMPLX_NEUTRAL.npz "
+            "(licensed files from smpl-x.is.tue.mpg.de; they cannot be shipped)"
+        )
+    if gender not in GENDERS:
+        raise BodyModelError(f"unknown SMPL-X gender {gender!r}; choose from {GENDERS}")
+    root = Path(body_model_dir)
+    if not root.exists():
+        raise BodyModelError(f"--body-model-dir {root} does not exist")
+    if root.is_file():
+        return root
+    names = [f"SMPLX_{gender.upper()}.npz", f"SMPLX_{gender.upper()}.pkl"]
+    for folder in (root, root / "smplx"):
+        for name in names:
+            if (folder / name).is_file():
+                return folder / name
+    raise BodyModelError(f"no SMPL-X model file in {root}: expected {names[0]} (or .pkl)")
+
+
+def load_smplx_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Read and validate an SMPL-X model file; one-line errors for missing keys/bad shapes."""
+    try:
+        if path.suffix == ".pkl":
+            with open(path, "rb") as f:
+                raw = pickle.load(f, encoding="latin1")
+        else:
+            raw = dict(np.load(path, allow_pickle=True))
+    except Exception as exc:
+        raise BodyModelError(f"{path} is not a readable SMPL-X model file ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise BodyModelError(f"{path} is not an SMPL-X model file (no arrays inside)")
+    arrays = {}
+    for key, shape in REQUIRED_ARRAYS.items():
+        if key not in raw:
+            raise BodyModelError(f"{path} is not a valid SMPL-X model file: missing {key!r}")
+        value = np.asarray(raw[key].toarray() if hasattr(raw[key], "toarray") else raw[key])
+        if value.ndim != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, value.shape, strict=True)
+        ):
+            want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+            raise BodyModelError(
+                f"{path} is not a valid SMPL-X model file: {key} has shape "
+                f"{value.shape}, expected {want}"
+            )
+        arrays[key] = value
+    n_verts = arrays["v_template"].shape[0]
+    for key in ("weights", "shapedirs", "posedirs"):
+        if arrays[key].shape[0] != n_verts:
+            raise BodyModelError(
+                f"{path}: {key} has {arrays[key].shape[0]} vertices, v_template {n_verts}"
+            )
+    if arrays["shapedirs"].shape[2] < N_BETAS + N_EXPRESSION:
+        raise BodyModelError(f"{path}: shapedirs needs ≥ 20 components (10 shape + 10 expression)")
+    if not all(np.isfinite(arrays[k]).all() for k in ("v_template", "weights", "shapedirs")):
+        raise BodyModelError(f"{path} contains NaN/inf values")
+    return arrays
+
+
+def labels_from_weights(weights: Tensor, canonical_vertices: Tensor, joints: Tensor) -> Tensor:
+    """Part labels from skinning weights when no label file is given (an approximation).
+
+    hands: argmax bone in the wrist + finger joints; eyes/mouth: argmax bone is an eye;
+    face: argmax bone is head or jaw and the vertex is in front of the head joint (z) and above
+    the jaw joint minus 4 cm; everything else body.
+    """
+    top = weights.argmax(-1)
+    labels = torch.zeros_like(top)
+    head, jaw = joints[15], joints[22]
+    front = (canonical_vertices[:, 2] > head[2]) & (canonical_vertices[:, 1] > jaw[1] - 0.04)
+    labels[(torch.isin(top, torch.tensor([15, 22]))) & front] = PartLabel.FACE
+    labels[torch.isin(top, torch.tensor(SMPLX_BONE_GROUPS["left_hand"]))] = PartLabel.LEFT_HAND
+    labels[torch.isin(top, torch.tensor(SMPLX_BONE_GROUPS["right_hand"]))] = PartLabel.RIGHT_HAND
+    labels[torch.isin(top, torch.tensor([23, 24]))] = PartLabel.EYES_MOUTH
+    return labels
+
+
+def load_label_file(path: Path, n_vertices: int) -> Tensor:
+    """Read an X-Avatar ``*_vertex_labels.pkl`` into per-vertex labels (V,)."""
+    try:
+        with open(path, "rb") as f:
+            raw = pickle.load(f, encoding="latin1")
+    except Exception as exc:
+        raise BodyModelError(f"cannot read the part-label file {path} ({exc})") from exc
+    labels = torch.zeros(n_vertices, dtype=torch.long)
+    for key, lab in (
+        ("face", PartLabel.FACE),
+        ("left_hand", PartLabel.LEFT_HAND),
+        ("right_hand", PartLabel.RIGHT_HAND),
+        ("eyes_mouth", PartLabel.EYES_MOUTH),
+    ):
+        if key not in raw:
+            raise BodyModelError(f"part-label file {path} has no {key!r} entry")
+        idx = torch.as_tensor(np.asarray(raw[key]), dtype=torch.long).reshape(-1)
+        if idx.numel() and (idx.min() < 0 or idx.max() >= n_vertices):
+            raise BodyModelError(
+                f"part-label file {path}: {key} indices outside 0..{n_vertices - 1}"
+            )
+        labels[idx] = lab
+    return labels
+
+
+class SMPLXBody(BodyModel):
+    """SMPL-X (55 joints, 10 betas, 10 expression coefficients), already in the xavatar frame.
+
+    Args:
+        body_model_dir: folder (or file) with the SMPL-X model.
+        gender: neutral | male | female.
+        betas: (10,) subject shape; default zeros.
+    """
+
+    name = "smplx"
+    n_body = 21
+    n_hand = 15
+    n_expression = N_EXPRESSION
+    n_shape = N_BETAS
+
+    def __init__(
+        self,
+        body_model_dir: str | Path | None,
+        gender: str = "neutral",
+        betas: Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        import smplx
+        from smplx.joint_names import JOINT_NAMES
+
+        path = find_smplx_file(body_model_dir, gender)
+        arrays = load_smplx_arrays(path)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # smplx prints warnings to stdout
+                self._smplx = smplx.SMPLX(
+                    str(path), gender=gender, ext=path.suffix[1:], use_pca=False,
+                    flat_hand_mean=False, num_betas=N_BETAS, num_expression_coeffs=N_EXPRESSION,
+                )  # fmt: skip
+        except Exception as exc:
+            raise BodyModelError(f"smplx could not load {path}: {exc}") from exc
+        self._smplx.requires_grad_(False)
+        self.model_file = path
+        self.gender = gender
+        self.bone_names = list(JOINT_NAMES[:N_JOINTS])
+        parents = arrays["kintree_table"][0].astype(np.int64).copy()
+        parents[0] = -1
+        self.parents = [int(p) for p in parents]
+        if any(p >= i for i, p in enumerate(self.parents) if i):
+            raise BodyModelError(f"{path}: kinematic tree is not ordered parents-first")
+        weights = torch.as_tensor(arrays["weights"], dtype=torch.float32)
+        self.register_buffer(
+            "_hands_mean",
+            torch.cat([self._smplx.left_hand_mean, self._smplx.right_hand_mean]).float(),
+            persistent=False,
+        )
+        labels_file = path.parent / f"non_watertight_{gender}_vertex_labels.pkl"
+        self._labels_file = labels_file if labels_file.is_file() else None
+        self._register_topology(
+            faces=torch.as_tensor(arrays["f"].astype(np.int64)),
+            skinning_weights=weights,
+            part_labels=torch.zeros(weights.shape[0], dtype=torch.long),  # set below
+            bone_groups={g: list(idx) for g, idx in SMPLX_BONE_GROUPS.items()},
+        )
+        shape = (
+            torch.zeros(N_BETAS) if betas is None else torch.as_tensor(betas, dtype=torch.float32)
+        )
+        if shape.numel() != N_BETAS or not bool(torch.isfinite(shape).all()):
+            raise BodyModelError(f"SMPL-X betas must be {N_BETAS} finite values")
+        self._finish_init(shape.reshape(-1))
+        if self._labels_file is not None:
+            self.part_labels = load_label_file(self._labels_file, self.num_vertices)
+        else:
+            self.part_labels = labels_from_weights(
+                weights, self.canonical_vertices, self.canonical_joints
+            )
+
+    def canonical_params(self, batch_size: int = 1) -> BodyParams:
+        p = self.zero_params(batch_size)
+        p.body_pose[:, 2] = torch.pi / 6  # left hip roll
+        p.body_pose[:, 5] = -torch.pi / 6  # right hip roll
+        p.jaw_pose[:, 0] = 0.2
+        flat = -self._hands_mean
+        p.left_hand_pose[:] = flat[:45]
+        p.right_hand_pose[:] = flat[45:]
+        return p
+
+    def _native(self, params: BodyParams) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        from smplx.lbs import batch_rigid_transform, batch_rodrigues, blend_shapes, vertices2joints
+
+        m = self._smplx
+        b = params.batch_size
+        betas = (self.subject_shape if params.shape is None else params.shape).expand(b, -1)
+        out = m(
+            betas=betas, global_orient=params.global_orient, body_pose=params.body_pose,
+            left_hand_pose=params.left_hand_pose, right_hand_pose=params.right_hand_pose,
+            jaw_pose=params.jaw_pose, leye_pose=params.eye_pose[:, :3],
+            reye_pose=params.eye_pose[:, 3:], expression=params.expression,
+            transl=params.transl, return_full_pose=True,
+        )  # fmt: skip
+        # smplx returns no bone transforms: recompute them with its own lbs building blocks.
+        rot = batch_rodrigues(out.full_pose.reshape(-1, 3)).view(b, N_JOINTS, 3, 3)
+        shape_components = torch.cat([betas, params.expression], dim=-1)
+        shapedirs = torch.cat([m.shapedirs, m.expr_dirs], dim=-1)
+        v_shaped = m.v_template + blend_shapes(shape_components, shapedirs)
+        rest_joints = vertices2joints(m.J_regressor, v_shaped)
+        eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+        pose_feature = (rot[:, 1:] - eye).reshape(b, -1)
+        rest_vertices = v_shaped + (pose_feature @ m.posedirs).view(b, -1, 3)
+        joints, transforms = batch_rigid_transform(rot, rest_joints, m.parents, dtype=rot.dtype)
+        transforms = transforms.clone()
+        transforms[:, :, :3, 3] += params.transl[:, None]
+        joints = joints + params.transl[:, None]
+        return out.vertices, rest_vertices, transforms, joints

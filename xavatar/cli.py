@@ -1,0 +1,107 @@
+"""The ``xavatar`` command line: thin wrappers over the Python API.
+
+Every user error ends as one line on stderr (``xavatar: error: ...``) and exit code 2.
+"""
+
+import logging
+import sys
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from xavatar.errors import XAvatarError
+
+log = logging.getLogger("xavatar")
+
+
+def body(
+    out: Path,
+    model: Literal["anny", "smplx"] = "anny",
+    body_model_dir: Path | None = None,
+    gender: Literal["neutral", "male", "female"] = "neutral",
+    force: bool = False,
+) -> None:
+    """Export a body model's canonical star-pose mesh for inspection.
+
+    Writes OUT/canonical.ply (part labels as vertex colours: body grey, face orange, left
+    hand green, right hand blue, eyes/mouth red), part_labels.npy, skinning_weights.npy and
+    body.json (bone names, parents, bone groups, parameter sizes).
+
+    Args:
+        out: output folder (created if needed; existing files are kept unless --force).
+        model: body model: anny (open, offline default) or smplx (needs --body-model-dir).
+        body_model_dir: folder holding SMPLX_<GENDER>.npz (smplx only).
+        gender: SMPL-X model gender.
+        force: overwrite files of an earlier export in OUT.
+    """
+    from xavatar.body import create_body_model
+    from xavatar.body.export import export_body_model
+
+    body_model = create_body_model(model, body_model_dir, gender=gender)
+    path = export_body_model(body_model, out, force=force)
+    counts = {k: v["num_vertices"] for k, v in _describe(body_model)["part_labels"].items()}
+    log.info(
+        "%s: %d vertices, %d bones; part labels %s; written to %s",
+        model,
+        body_model.num_vertices,
+        body_model.num_bones,
+        counts,
+        path,
+    )
+
+
+def _describe(body_model):
+    from xavatar.body.export import body_description
+
+    return body_description(body_model)
+
+
+def demo(
+    out: Path = Path("demo_out"),
+    quick: bool = False,
+    force: bool = False,
+) -> None:
+    """The embedded-default main job (no downloads).
+
+    The full demo (synthetic subject → training → animation → evaluation → report) is built
+    by later issues; today it runs the parts that exist: it builds the open Anny body model
+    and exports its canonical mesh, labels and bone groups to OUT/body.
+
+    Args:
+        out: output folder.
+        quick: smaller, faster settings (kept for the full demo).
+        force: overwrite files of an earlier run in OUT.
+    """
+    del quick  # the existing stage has one size
+    body(out=out / "body", model="anny", force=force)
+    log.info(
+        "demo: body-model stage done. Training, animation and evaluation are not implemented "
+        "yet (issues #3-#5), so the demo stops here."
+    )
+
+
+COMMANDS = {
+    "body": body,
+    "demo": demo,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        tyro.extras.subcommand_cli_from_dict(
+            COMMANDS, args=argv, prog="xavatar",
+            description="Animatable, textured, expressive human avatars.",
+        )  # fmt: skip
+    except XAvatarError as exc:
+        print(f"xavatar: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    except KeyboardInterrupt:
+        print("xavatar: interrupted", file=sys.stderr)  # noqa: T201
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
