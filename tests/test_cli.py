@@ -1,0 +1,78 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import trimesh
+
+from xavatar.body.export import PART_COLORS
+from xavatar.body.parts import PartLabel
+from xavatar.cli import main
+
+
+def test_body_export_anny(tmp_path, anny_body, capsys):
+    out = tmp_path / "body"
+    assert main(["body", "--out", str(out)]) == 0
+    mesh = trimesh.load(out / "canonical.ply", process=False)
+    labels = np.load(out / "part_labels.npy")
+    assert mesh.vertices.shape == (anny_body.num_vertices, 3)
+    assert np.allclose(mesh.vertices, anny_body.canonical_vertices.numpy(), atol=1e-6)
+    assert labels.shape == (anny_body.num_vertices,)
+    colors = np.asarray(mesh.visual.vertex_colors)[:, :3]
+    for lab in PartLabel:
+        assert (colors[labels == lab] == PART_COLORS[lab]).all()
+    weights = np.load(out / "skinning_weights.npy")
+    assert weights.shape == (anny_body.num_vertices, 105)
+    desc = json.loads((out / "body.json").read_text())
+    assert desc["model"] == "anny" and len(desc["bone_names"]) == 105
+    assert len(desc["parents"]) == 105 and desc["parents"][0] == -1
+    assert {g: len(v["indices"]) for g, v in desc["bone_groups"].items()} == {
+        "face": 5, "left_hand": 20, "right_hand": 20, "body": 9, "full": 50}  # fmt: skip
+    assert desc["bone_groups"]["face"]["names"] == ["neck02", "head", "jaw", "eye.L", "eye.R"]
+    assert sum(v["num_vertices"] for v in desc["part_labels"].values()) == anny_body.num_vertices
+
+
+def test_body_export_refuses_to_overwrite(tmp_path, anny_body, capsys):
+    out = tmp_path / "body"
+    assert main(["body", "--out", str(out)]) == 0
+    (out / "body.json").write_text("user data")
+    capsys.readouterr()
+    assert main(["body", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("xavatar: error:") and "--force" in err and "\n" not in err
+    assert (out / "body.json").read_text() == "user data"
+    assert main(["body", "--out", str(out), "--force"]) == 0
+    assert json.loads((out / "body.json").read_text())["model"] == "anny"
+
+
+def test_body_export_smplx(tmp_path, smplx_dir):
+    out = tmp_path / "smplx"
+    assert (
+        main(["body", "--model", "smplx", "--body-model-dir", str(smplx_dir), "--out", str(out)])
+        == 0
+    )
+    desc = json.loads((out / "body.json").read_text())
+    assert desc["model"] == "smplx" and desc["num_vertices"] == 10475
+    assert desc["bone_groups"]["face"]["names"] == ["neck", "head", "jaw"]
+    assert desc["condition_dim"] == 73
+
+
+def test_missing_body_model_dir_is_one_line(tmp_path, capsys):
+    for args, needle in (
+        ([], "needs --body-model-dir"),
+        (["--body-model-dir", str(tmp_path / "missing")], "does not exist"),
+        (["--body-model-dir", str(tmp_path)], "SMPLX_NEUTRAL.npz"),
+    ):
+        assert main(["body", "--model", "smplx", "--out", str(tmp_path / "o"), *args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists()  # nothing written on error
+
+
+def test_console_script_exit_codes(tmp_path):
+    cmd = [sys.executable, "-m", "xavatar.cli"]
+    ok = subprocess.run([*cmd, "--help"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "body" in ok.stdout
+    bad = subprocess.run([*cmd, "body", "--model", "smplx", "--out", str(tmp_path)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
