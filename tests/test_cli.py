@@ -1,6 +1,8 @@
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -27,7 +29,7 @@ def test_body_export_anny(tmp_path, anny_body, capsys):
     assert desc["model"] == "anny" and len(desc["bone_names"]) == 105
     assert len(desc["parents"]) == 105 and desc["parents"][0] == -1
     assert {g: len(v["indices"]) for g, v in desc["bone_groups"].items()} == {
-        "face": 5, "left_hand": 20, "right_hand": 20, "body": 9, "full": 50}  # fmt: skip
+        "face": 5, "left_hand": 20, "right_hand": 20, "body": 9, "full": 53}  # fmt: skip
     assert desc["bone_groups"]["face"]["names"] == ["neck02", "head", "jaw", "eye.L", "eye.R"]
     assert sum(v["num_vertices"] for v in desc["part_labels"].values()) == anny_body.num_vertices
 
@@ -70,9 +72,28 @@ def test_missing_body_model_dir_is_one_line(tmp_path, capsys):
 
 
 def test_console_script_exit_codes(tmp_path):
-    cmd = [sys.executable, "-m", "xavatar.cli"]
+    script = shutil.which("xavatar") or str(Path(sys.executable).parent / "xavatar")
+    cmd = [script]
     ok = subprocess.run([*cmd, "--help"], capture_output=True, text=True)
     assert ok.returncode == 0 and "body" in ok.stdout
     bad = subprocess.run([*cmd, "body", "--model", "smplx", "--out", str(tmp_path)],
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_out_below_a_file_is_a_clear_error(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["body", "--out", str(blocker / "sub")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_demo_reruns_into_its_own_folder(tmp_path, anny_body, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    assert main(["demo", "--out", str(out)]) == 0  # refreshes its own earlier run
+    other = tmp_path / "theirs"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep")
+    assert main(["demo", "--out", str(other)]) == 2
+    assert (other / "notes.txt").read_text() == "keep"

@@ -3,6 +3,7 @@
 Every user error ends as one line on stderr (``xavatar: error: ...``) and exit code 2.
 """
 
+import json
 import logging
 import sys
 from pathlib import Path
@@ -74,7 +75,14 @@ def demo(
         force: overwrite files of an earlier run in OUT.
     """
     del quick  # the existing stage has one size
-    body(out=out / "body", model="anny", force=force)
+    marker = out / "xavatar-demo.json"
+    # A folder that holds an earlier demo run is ours to refresh; anything else needs --force.
+    if out.exists() and any(out.iterdir()) and not marker.exists() and not force:
+        raise XAvatarError(
+            f"{out} is not empty and holds no earlier demo; pass --force or pick --out"
+        )
+    body(out=out / "body", model="anny", force=True)
+    marker.write_text(json.dumps({"stages": ["body"]}))
     log.info(
         "demo: body-model stage done. Training, animation and evaluation are not implemented "
         "yet (issues #3-#5), so the demo stops here."

@@ -12,6 +12,8 @@ def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = 
     Only the named files are ever replaced; anything else in the folder is left alone.
     """
     out = Path(out_dir)
+    if any(p.exists() and not p.is_dir() for p in (out, *out.parents)):
+        raise XAvatarError(f"--out {out}: a part of this path exists and is not a folder")
     if out.exists() and not out.is_dir():
         raise XAvatarError(f"--out {out} exists and is not a folder")
     existing = [name for name in files if (out / name).exists()]
@@ -19,5 +21,8 @@ def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = 
         raise XAvatarError(
             f"{out} already holds {', '.join(existing)}; pass --force to overwrite them"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise XAvatarError(f"cannot create --out {out}: {exc.strerror or exc}") from exc
     return out

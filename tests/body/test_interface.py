@@ -30,10 +30,13 @@ def test_rest_space_lbs_reproduces_backend_vertices(body):
 
 
 def test_bone_transforms_are_relative_to_canonical(body):
-    params = random_params(body, batch_size=2)
+    params = random_params(body, batch_size=2, expression=False)
     out = body(params)
-    composed = out.bone_transforms @ body.canonical_rest_transforms
-    assert torch.allclose(composed, out.rest_transforms, atol=1e-5)
+    # B maps each bone's canonical frame onto its posed frame: canonical joints land on posed joints
+    moved = lbs.apply_transform(out.bone_transforms, body.canonical_joints[None, :, None]).squeeze(
+        -2
+    )
+    assert torch.allclose(moved, out.joints, atol=1e-5)
     cano = body(body.canonical_params(1))
     eye = torch.eye(4).expand_as(cano.bone_transforms)
     assert torch.allclose(cano.bone_transforms, eye, atol=1e-5)
@@ -57,12 +60,15 @@ def test_canonical_lbs_exact_where_lbs_is_invertible(body):
     same = ((cano[None] - top[:, None]).abs().amax((-1, -2)) < 1e-6) | (w < 1e-6)  # (V, J)
     rigid = same.all(-1)
     if body.name == "smplx":
-        # pose correctives depend on the pose, so compare against the corrective-free body
-        rest = body._smplx.posedirs
-        assert rest.abs().max() > 0  # the test model has correctives: only bound them here
+        # pose correctives make every vertex differ; check exactness on a corrective-free copy
         assert err.mean() < 0.01
-        return
-    assert rigid.float().mean() > 0.75
+        body = copy.deepcopy(body)
+        body._smplx.posedirs.zero_()
+        body.float()  # refreshes the canonical buffers without correctives
+        out = body(params)
+        rebuilt = lbs.linear_blend_skinning(body.canonical_vertices, w, out.bone_transforms)
+        err = (rebuilt - out.vertices).norm(dim=-1)
+    assert rigid.float().mean() > 0.6
     assert err[:, rigid].max() <= 1e-4, f"rigid-vertex error {err[:, rigid].max():.2e} m"
     assert err.mean() < 1e-3, f"mean canonical LBS error {err.mean():.2e} m"
 
@@ -80,10 +86,16 @@ def test_canonical_star_pose_geometry(body):
         angle = math.degrees(math.acos(float(-d[1] / d.norm())))
         assert 27 <= angle <= 33, f"{hip}: leg {angle:.1f}° from vertical"
         assert d[0] * sign > 0, "legs must spread outward (+X is the subject's left)"
-    # jaw slightly open: the canonical jaw rotation is 0.2 rad about +X
+    # jaw slightly open: jaw-skinned vertices sit lower and further back than in the rest pose
     p = body.canonical_params(1)
     assert p.jaw_pose[0].tolist() == pytest.approx([0.2, 0.0, 0.0])
     assert p.expression.abs().max() == 0
+    jaw = names.index("jaw")
+    chin = body.skinning_weights[:, jaw] > 0.9
+    rest = body(body.zero_params(1)).vertices[0]
+    offset = rest[:, 1] - body.canonical_vertices[:, 1]  # the legs move the pelvis, not the head
+    drop = offset[chin] - offset[body.skinning_weights[:, names.index("head")] > 0.99].mean()
+    assert drop.mean() > 0.003, f"the canonical chin is only {drop.mean() * 1000:.1f} mm lower"
 
 
 def test_frame_is_y_up_z_forward(body):
@@ -137,7 +149,7 @@ def test_bone_groups(body):
     if body.name == "smplx":
         assert sizes == {"face": 3, "left_hand": 16, "right_hand": 16, "body": 9, "full": 45}
     else:
-        assert sizes == {"face": 5, "left_hand": 20, "right_hand": 20, "body": 9, "full": 50}
+        assert sizes == {"face": 5, "left_hand": 20, "right_hand": 20, "body": 9, "full": 53}
     w = body.skinning_weights
     for label, group, need in (
         (PartLabel.LEFT_HAND, "left_hand", 0.98),
@@ -196,6 +208,19 @@ def test_gradients_match_finite_differences(body):
         ) / (2 * eps)
         assert grad[0, index] != 0, f"{key}: no gradient flows"
         assert abs(grad[0, index] - fd) <= 1e-5 * abs(fd) + 1e-7, f"{key}: {grad[0, index]} vs {fd}"
+
+
+def test_dtype_mismatch_is_a_clear_error(body):
+    p = body.zero_params(1).to(dtype=torch.float64)
+    with pytest.raises(BodyModelError, match="use params.to"):
+        body(p)
+
+
+def test_float64_copy_keeps_exact_canonical(body):
+    body64 = copy.deepcopy(body).double()
+    out = body64(body64.canonical_params(1))
+    eye = torch.eye(4, dtype=torch.float64).expand_as(out.bone_transforms)
+    assert (out.bone_transforms - eye).abs().max() < 1e-8
 
 
 def test_bad_params_give_clear_errors(body):

@@ -78,6 +78,10 @@ def test_model_file_found_in_smplx_subfolder(tmp_path):
         ),
         (lambda a: a.update(weights=a["weights"][:100]), "weights has 100 vertices"),
         (lambda a: a["v_template"].__setitem__((0, 0), np.nan), "NaN"),
+        (lambda a: a["posedirs"].__setitem__((5, 0, 0), np.inf), "NaN/inf values in posedirs"),
+        (lambda a: a.update(v_template=a["v_template"].astype(str)), "not numeric"),
+        (lambda a: a["f"].__setitem__((0, 0), 10**6), "faces must be integer vertex indices"),
+        (lambda a: a["kintree_table"].__setitem__((0, 5), 7), "parent before its child"),
     ],
 )
 def test_invalid_model_files_are_rejected(tmp_path, break_it, message):
@@ -108,3 +112,20 @@ def test_betas_change_the_body(smplx_dir):
     assert (a.canonical_vertices - b.canonical_vertices).norm(dim=-1).max() > 1e-3
     with pytest.raises(BodyModelError, match="betas"):
         create_body_model("smplx", smplx_dir, shape=torch.zeros(3))
+
+
+def test_bad_label_files(tmp_path):
+    np.savez(tmp_path / "SMPLX_NEUTRAL.npz", **synthetic_smplx_arrays())
+    path = tmp_path / "non_watertight_neutral_vertex_labels.pkl"
+    for bad, msg in (([1, 2], "dict"), ({"face": ["a"], "left_hand": [], "right_hand": [],
+                      "eyes_mouth": []}, "integer vertex indices")):  # fmt: skip
+        with open(path, "wb") as f:
+            pickle.dump(bad, f)
+        with pytest.raises(BodyModelError, match=msg):
+            create_body_model("smplx", tmp_path)
+    mask = np.zeros(N_VERTICES, bool)
+    mask[[7, 8]] = True
+    with open(path, "wb") as f:
+        pickle.dump({"face": mask, "left_hand": [], "right_hand": [], "eyes_mouth": []}, f)
+    body = create_body_model("smplx", tmp_path)
+    assert (body.part_labels == PartLabel.FACE).nonzero().flatten().tolist() == [7, 8]

@@ -172,6 +172,10 @@ def _cached_part_labels(path: str) -> Tensor:
     return anny_part_labels(_load_anny(path))
 
 
+def _part_labels(path: str) -> Tensor:
+    return _cached_part_labels(path).clone()  # each model owns its labels
+
+
 class AnnyBody(BodyModel):
     """Anny with a jaw bone, in the xavatar frame.
 
@@ -217,7 +221,7 @@ class AnnyBody(BodyModel):
         self._register_topology(
             faces=m.faces,
             skinning_weights=m.dense_vertex_bone_weights.to(torch.float32),
-            part_labels=_cached_part_labels(path),
+            part_labels=_part_labels(path),
             bone_groups={g: [index[n] for n in names] for g, names in ANNY_BONE_GROUPS.items()},
         )
         if phenotype is None:
@@ -280,7 +284,8 @@ class AnnyBody(BodyModel):
         frames = c @ rest_poses[..., :3, :3]
         rot = lbs.axis_angle_to_matrix(self.local_rotations(params))
         local_rot = frames.transpose(-1, -2) @ rot @ frames
-        transl = (c.T @ params.transl.unsqueeze(-1)).squeeze(-1)
+        # The root delta's translation is also read in the root's rest axes: d = (C P_0)ᵀ t.
+        transl = (frames[:, 0].transpose(-1, -2) @ params.transl.unsqueeze(-1)).squeeze(-1)
         local = lbs.make_transform(local_rot, torch.zeros_like(rest_poses[..., :3, 3]))
         local[:, 0, :3, 3] = transl
         transforms, bone_poses = m.get_bone_transforms(local, rest_poses, "local-bone-world")

@@ -93,7 +93,12 @@ class BodyParams:
         out = {}
         for f in fields(BodyParams):
             values = [getattr(p, f.name) for p in items]
-            out[f.name] = None if any(v is None for v in values) else torch.cat(values)
+            if all(v is None for v in values):
+                out[f.name] = None
+            elif any(v is None for v in values):
+                raise BodyModelError(f"cannot concatenate BodyParams with and without {f.name}")
+            else:
+                out[f.name] = torch.cat(values)
         return BodyParams(**out)
 
     def as_dict(self) -> dict[str, Tensor | None]:
@@ -175,6 +180,16 @@ class BodyModel(nn.Module, ABC):
         self.register_buffer("canonical_rest_transforms", out[2][0].clone(), persistent=False)
         self.register_buffer("canonical_joints", out[3][0].clone(), persistent=False)
 
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        if hasattr(self, "canonical_rest_transforms"):  # recompute at the new precision
+            with torch.no_grad():
+                out = self._native(self.canonical_params(1))
+            self.canonical_vertices = out[0][0].clone()
+            self.canonical_rest_transforms = out[2][0].clone()
+            self.canonical_joints = out[3][0].clone()
+        return self
+
     @property
     def num_bones(self) -> int:
         return len(self.bone_names)
@@ -224,6 +239,12 @@ class BodyModel(nn.Module, ABC):
             if key == "shape" and value is None:
                 continue
             check_tensor(value, f"{self.name} {key}", (b, *size), error=BodyModelError)
+            ref = self.skinning_weights
+            if value.dtype != ref.dtype or value.device != ref.device:
+                raise BodyModelError(
+                    f"{self.name} {key} is {value.dtype} on {value.device} but the model is "
+                    f"{ref.dtype} on {ref.device}; use params.to(device, dtype)"
+                )
         return params
 
     def condition(self, params: BodyParams) -> Tensor:

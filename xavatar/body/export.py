@@ -68,5 +68,5 @@ def export_body_model(body: BodyModel, out_dir: str | Path, force: bool = False)
     mesh.export(out / "canonical.ply")
     np.save(out / "part_labels.npy", labels.astype(np.int64))
     np.save(out / "skinning_weights.npy", body.skinning_weights.cpu().numpy().astype(np.float32))
-    (out / "body.json").write_text(json.dumps(body_description(body), indent=1))
+    (out / "body.json").write_text(json.dumps(body_description(body), indent=1, allow_nan=False))
     return out

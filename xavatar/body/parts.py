@@ -67,7 +67,7 @@ _ANNY_HAND_BONES = [
 #  - hands: wrist + the 19 finger/metacarpal bones of that side (SMPL-X has 15 + wrist).
 #  - body: the same nine joints as SMPL-X (pelvis, hips, knees, shoulders, elbows); Anny's
 #    twist bones (upperleg02, lowerarm02, …) are reached by Broyden from these starts.
-#  - full: body + head + both hands, like SMPL-X (no neck, no jaw).
+#  - full: body + head + jaw + eyes + both hands, like SMPL-X's list (which has joints 15, 22–24).
 ANNY_BONE_GROUPS: dict[str, tuple[str, ...]] = {
     "face": ("neck02", "head", "jaw", "eye.L", "eye.R"),
     "left_hand": tuple(f"{b}.L" for b in _ANNY_HAND_BONES),
@@ -86,7 +86,7 @@ ANNY_BONE_GROUPS: dict[str, tuple[str, ...]] = {
 }
 ANNY_BONE_GROUPS["full"] = (
     ANNY_BONE_GROUPS["body"]
-    + ("head",)
+    + ("head", "jaw", "eye.L", "eye.R")
     + ANNY_BONE_GROUPS["left_hand"]
     + ANNY_BONE_GROUPS["right_hand"]
 )

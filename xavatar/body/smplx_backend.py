@@ -86,7 +86,14 @@ def load_smplx_arrays(path: Path) -> dict[str, np.ndarray]:
     for key, shape in REQUIRED_ARRAYS.items():
         if key not in raw:
             raise BodyModelError(f"{path} is not a valid SMPL-X model file: missing {key!r}")
-        value = np.asarray(raw[key].toarray() if hasattr(raw[key], "toarray") else raw[key])
+        try:
+            value = np.asarray(raw[key].toarray() if hasattr(raw[key], "toarray") else raw[key])
+        except Exception as exc:
+            raise BodyModelError(f"{path}: cannot read {key!r} ({exc})") from exc
+        if not np.issubdtype(value.dtype, np.number):
+            raise BodyModelError(f"{path} is not a valid SMPL-X model file: {key} is not numeric")
+        if not np.isfinite(value).all():
+            raise BodyModelError(f"{path} contains NaN/inf values in {key}")
         if value.ndim != len(shape) or any(
             s is not None and s != d for s, d in zip(shape, value.shape, strict=True)
         ):
@@ -104,8 +111,13 @@ def load_smplx_arrays(path: Path) -> dict[str, np.ndarray]:
             )
     if arrays["shapedirs"].shape[2] < N_BETAS + N_EXPRESSION:
         raise BodyModelError(f"{path}: shapedirs needs ≥ 20 components (10 shape + 10 expression)")
-    if not all(np.isfinite(arrays[k]).all() for k in ("v_template", "weights", "shapedirs")):
-        raise BodyModelError(f"{path} contains NaN/inf values")
+    faces = arrays["f"]
+    if not np.issubdtype(faces.dtype, np.integer) or faces.min() < 0 or faces.max() >= n_verts:
+        raise BodyModelError(f"{path}: faces must be integer vertex indices in 0..{n_verts - 1}")
+    parents = arrays["kintree_table"][0].astype(np.int64)
+    parents[0] = -1
+    if any(not -1 <= p < i for i, p in enumerate(parents) if i):
+        raise BodyModelError(f"{path}: kinematic tree must list each parent before its child")
     return arrays
 
 
@@ -134,6 +146,8 @@ def load_label_file(path: Path, n_vertices: int) -> Tensor:
             raw = pickle.load(f, encoding="latin1")
     except Exception as exc:
         raise BodyModelError(f"cannot read the part-label file {path} ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise BodyModelError(f"part-label file {path} must hold a dict of index lists")
     labels = torch.zeros(n_vertices, dtype=torch.long)
     for key, lab in (
         ("face", PartLabel.FACE),
@@ -143,7 +157,12 @@ def load_label_file(path: Path, n_vertices: int) -> Tensor:
     ):
         if key not in raw:
             raise BodyModelError(f"part-label file {path} has no {key!r} entry")
-        idx = torch.as_tensor(np.asarray(raw[key]), dtype=torch.long).reshape(-1)
+        arr = np.asarray(raw[key]).reshape(-1)
+        if arr.dtype == bool and arr.size == n_vertices:  # a per-vertex mask
+            arr = np.nonzero(arr)[0]
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            raise BodyModelError(f"part-label file {path}: {key} must list integer vertex indices")
+        idx = torch.as_tensor(arr.astype(np.int64), dtype=torch.long)
         if idx.numel() and (idx.min() < 0 or idx.max() >= n_vertices):
             raise BodyModelError(
                 f"part-label file {path}: {key} indices outside 0..{n_vertices - 1}"
@@ -194,8 +213,6 @@ class SMPLXBody(BodyModel):
         parents = arrays["kintree_table"][0].astype(np.int64).copy()
         parents[0] = -1
         self.parents = [int(p) for p in parents]
-        if any(p >= i for i, p in enumerate(self.parents) if i):
-            raise BodyModelError(f"{path}: kinematic tree is not ordered parents-first")
         weights = torch.as_tensor(arrays["weights"], dtype=torch.float32)
         self.register_buffer(
             "_hands_mean",
@@ -222,6 +239,11 @@ class SMPLXBody(BodyModel):
             self.part_labels = labels_from_weights(
                 weights, self.canonical_vertices, self.canonical_joints
             )
+
+    @property
+    def hands_mean(self) -> Tensor:
+        """(90,) left then right SMPL-X hand mean pose (hand poses here are relative to it)."""
+        return self._hands_mean
 
     def canonical_params(self, batch_size: int = 1) -> BodyParams:
         p = self.zero_params(batch_size)

@@ -1,0 +1,264 @@
+"""``xavatar synth``: a complete synthetic subject in the X-Humans layout, with ground truth.
+
+The subject is the open Anny body (any phenotype) wearing a loose striped shirt, trousers,
+shoes and a hair volume (``garments.py``) with a painted UV texture (``texture.py``), performing
+train and test takes whose body motions, hand gestures and facial expressions are disjoint
+(``motions.py``).  Per frame it writes the watertight scan (``meshes_pkl``), the texture atlas,
+the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and cameras.
+``minimal=True`` gives a minimally-clothed subject (the body surface itself, like GRAB).
+"""
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
+
+from xavatar.body.anny_backend import AnnyBody
+from xavatar.data.params import params_to_dicts
+from xavatar.data.synth.garments import clothing_displacement, garment_masks
+from xavatar.data.synth.motions import TEST_PROGRAM, TRAIN_PROGRAM, Rig, poses_to_params, take_poses
+from xavatar.data.synth.texture import paint_atlas, subject_texcoords
+from xavatar.data.xhumans import (
+    SUBJECT_FORMAT,
+    SUBJECT_FORMAT_VERSION,
+    ScanMesh,
+    write_atlas_pkl,
+    write_depth,
+    write_params_pkl,
+    write_scan_pkl,
+)
+from xavatar.errors import XAvatarError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SynthConfig:
+    """Options of a synthetic subject (defaults: a 2-core-CPU-sized subject, ~100 frames)."""
+
+    seed: int = 0
+    """Random seed; the same seed gives the same subject, byte for byte."""
+    minimal: bool = False
+    """Minimally clothed: the scan is the body surface itself (no clothes or hair)."""
+    phenotype: tuple[float, float, float, float, float, float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
+    """Anny shape: gender, age, muscle, weight, height, proportions, each in [0, 1]."""
+    train_takes: int = 3
+    """Number of train takes (at most 4)."""
+    test_takes: int = 2
+    """Number of test takes (at most 3)."""
+    frames: int = 24
+    """Frames per train take."""
+    test_frames: int = 16
+    """Frames per test take."""
+    atlas_size: int = 512
+    """Texture atlas side in pixels (X-Humans: 1024)."""
+    rgbd: bool = False
+    """Also render a colour + depth image per frame (800 × 1200 × image_scale, FoV 30°)."""
+    image_scale: float = 1.0
+    """Scale of the RGB-D image size relative to the official 800 × 1200."""
+    noise_mm: float = 0.0
+    """Gaussian scan noise along the normal, standard deviation in mm."""
+    holes: int = 0
+    """Number of 4 cm holes punched into each scan (then scans are no longer watertight)."""
+
+
+def _check(cfg: SynthConfig) -> None:
+    if not 1 <= cfg.train_takes <= len(TRAIN_PROGRAM):
+        raise XAvatarError(f"--train-takes must be 1..{len(TRAIN_PROGRAM)}")
+    if not 1 <= cfg.test_takes <= len(TEST_PROGRAM):
+        raise XAvatarError(f"--test-takes must be 1..{len(TEST_PROGRAM)}")
+    if cfg.frames < 2 or cfg.test_frames < 2:
+        raise XAvatarError("--frames and --test-frames must be at least 2")
+    if not 16 <= cfg.atlas_size <= 4096:
+        raise XAvatarError("--atlas-size must be in 16..4096")
+    if not 0.05 <= cfg.image_scale <= 2:
+        raise XAvatarError("--image-scale must be in 0.05..2")
+    if cfg.noise_mm < 0 or cfg.holes < 0:
+        raise XAvatarError("--noise-mm and --holes must be ≥ 0")
+    if len(cfg.phenotype) != 6 or not all(0 <= x <= 1 for x in cfg.phenotype):
+        raise XAvatarError("--phenotype needs 6 values in [0, 1]")
+
+
+class ScanBuilder:
+    """Turns posed bodies into textured scans (shared state: topology, masks, atlas, UV split)."""
+
+    def __init__(self, body: AnnyBody, cfg: SynthConfig) -> None:
+        self.body, self.cfg = body, cfg
+        faces = body.faces.numpy()
+        comps = trimesh.graph.connected_components(
+            trimesh.Trimesh(body.canonical_vertices.numpy(), faces, process=False).edges,
+            nodes=np.arange(body.num_vertices),
+        )
+        tongue = min(comps, key=len)  # components: body, two eyeballs (72), tongue (226)
+        keep_face = ~np.isin(faces, tongue).any(1)
+        self.faces = faces[keep_face]
+        tc, all_ftc = subject_texcoords(body)
+        ftc = all_ftc[keep_face]
+        # One scan vertex per (body vertex, uv) pair: UV seams split vertices as in real scans.
+        pairs = np.stack([self.faces.reshape(-1), ftc.reshape(-1)], 1)
+        uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
+        self.scan_to_body = uniq[:, 0]
+        self.scan_uvs = tc[uniq[:, 1]]
+        self.scan_faces = inverse.reshape(-1, 3)
+        self.masks = garment_masks(body)
+        cano = body.canonical_vertices.numpy()
+        joints = {n: body.canonical_joints[i].numpy() for i, n in enumerate(body.bone_names)}
+        labels = body.part_labels.numpy()
+        eye_y = joints["eye.L"][1]
+        mouth = cano[(labels == 4) & (cano[:, 1] < eye_y - 0.03)]  # mouth cavity (eyes_mouth)
+        joints["mouth"] = np.array([0.0, mouth[:, 1].mean(), mouth[:, 2].max()])
+        self.canonical = cano
+        self.atlas = paint_atlas(
+            cano, faces, tc, all_ftc, self.masks,
+            body.part_labels.numpy(), joints, cfg.atlas_size, cfg.seed,
+        )  # fmt: skip
+        rng = np.random.default_rng(cfg.seed + 1)
+        self.style = {
+            "shirt": 0.025 * rng.uniform(0.85, 1.15), "pants": 0.013 * rng.uniform(0.85, 1.15),
+            "hair": 0.045 * rng.uniform(0.8, 1.1), "shoes": 0.008,
+            "fold_wavelength": 0.07 * rng.uniform(0.8, 1.2), "fold_phase": rng.uniform(0, 6.28),
+        }  # fmt: skip
+        names = body.bone_names
+        self._angle_bones = {
+            "elbow.L": "lowerarm01.L", "elbow.R": "lowerarm01.R", "knee.L": "lowerleg01.L",
+            "knee.R": "lowerleg01.R", "hip.L": "upperleg01.L", "hip.R": "upperleg01.R",
+            "shoulder.L": "upperarm01.L", "shoulder.R": "upperarm01.R",
+        }  # fmt: skip
+        self._angle_idx = {k: names.index(b) for k, b in self._angle_bones.items()}
+        hem = self.masks.shirt * np.clip((joints["spine03"][1] - cano[:, 1]) / 0.25, 0, 1)
+        self.hem = hem.astype(np.float32)
+
+    def scan(self, vertices: np.ndarray, local_rotations: np.ndarray, rng) -> ScanMesh:
+        """vertices (V, 3) posed body, local_rotations (J, 3) → the scan of that frame."""
+        mesh = trimesh.Trimesh(vertices, self.faces, process=False)
+        normals = np.asarray(mesh.vertex_normals, np.float32)
+        v = vertices.astype(np.float32).copy()
+        if not self.cfg.minimal:
+            angles = {
+                k: float(np.linalg.norm(local_rotations[i])) for k, i in self._angle_idx.items()
+            }
+            d = clothing_displacement(self.masks, self.canonical, angles, self.style)
+            v += normals * d[:, None]
+            raise_ = max(angles["shoulder.L"], angles["shoulder.R"]) / 1.3
+            v[:, 1] += 0.03 * min(raise_, 1.2) * self.hem  # the shirt rides up with the arms
+        if self.cfg.noise_mm > 0:
+            v += normals * rng.normal(0, self.cfg.noise_mm / 1000, (len(v), 1)).astype(np.float32)
+        faces = self.scan_faces
+        if self.cfg.holes:
+            sv = v[self.scan_to_body]
+            centers = sv[rng.choice(len(sv), self.cfg.holes, replace=False)]
+            inside = np.zeros(len(faces), bool)
+            for c in centers:
+                inside |= (np.linalg.norm(sv[faces] - c, axis=-1) < 0.04).all(1)
+            faces = faces[~inside]
+        scan_v = v[self.scan_to_body]
+        scan_n = trimesh.Trimesh(v, self.faces, process=False).vertex_normals[self.scan_to_body]
+        return ScanMesh(scan_v, faces.astype(np.int64), scan_n.astype(np.float32), self.scan_uvs)
+
+
+def _subject_files(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise XAvatarError(f"--out {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise XAvatarError(f"{out} is not empty; pass --force to write the subject into it anyway")
+
+
+def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -> dict:
+    """Write a synthetic subject to ``out``; returns a summary (frames, seconds, bytes)."""
+    _check(cfg)
+    out = Path(out)
+    _subject_files(out, force)
+    start = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    body = AnnyBody(phenotype=torch.tensor(cfg.phenotype))
+    rig = Rig(body)
+    builder = ScanBuilder(body, cfg)
+    rng = np.random.default_rng(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    gender = "female" if cfg.phenotype[0] >= 0.5 else "male"
+    (out / "gender.txt").write_text(gender + "\n")
+    import anny
+
+    meta = {
+        "format": SUBJECT_FORMAT, "version": SUBJECT_FORMAT_VERSION, "body_model": "anny",
+        "shape": list(cfg.phenotype), "gender": gender, "anny_version": anny.__version__,
+        "rig": "anny-jaw-105", "params_dir": "ANNY", "frame": "xavatar (metres, Y up, +Z forward)",
+    }  # fmt: skip
+    (out / "body_model.json").write_text(json.dumps(meta, indent=1))
+    np.save(out / "scan_to_body.npy", builder.scan_to_body.astype(np.int64))
+    programs = {"train": TRAIN_PROGRAM[: cfg.train_takes], "test": TEST_PROGRAM[: cfg.test_takes]}
+    total = sum(len(p) for p in programs.values())
+    takes_meta = []
+    bar = tqdm(total=cfg.train_takes * cfg.frames + cfg.test_takes * cfg.test_frames,
+               desc="synth", unit="frame", disable=None)  # fmt: skip
+    for split, program in programs.items():
+        n_frames = cfg.frames if split == "train" else cfg.test_frames
+        for k, spec in enumerate(program):
+            take_dir = out / split / f"Take{k + 1}"
+            for sub in ("meshes_pkl", "ANNY"):
+                (take_dir / sub).mkdir(parents=True, exist_ok=True)
+            poses = take_poses(
+                rig, spec, n_frames, seed=cfg.seed * 100 + k + (50 if split == "test" else 0)
+            )
+            params = poses_to_params(body, poses)
+            with torch.no_grad():
+                posed = body(params).vertices.numpy()
+            frames = list(range(1, n_frames + 1))
+            cams = None
+            if cfg.rgbd:
+                cams = _render_setup(take_dir, posed[0], cfg, len(frames))
+            for i, (frame, fields) in enumerate(zip(frames, params_to_dicts(params), strict=True)):
+                scan = builder.scan(posed[i], poses[i].rotations, rng)
+                write_scan_pkl(take_dir / "meshes_pkl" / f"mesh-f{frame:05d}.pkl", scan)
+                write_atlas_pkl(take_dir / "meshes_pkl" / f"atlas-f{frame:05d}.pkl", builder.atlas)
+                write_params_pkl(take_dir / "ANNY" / f"mesh-f{frame:05d}_anny.pkl", fields)
+                reg = trimesh.Trimesh(posed[i], body.faces.numpy(), process=False)
+                reg.export(take_dir / "ANNY" / f"mesh-f{frame:05d}_anny.ply")
+                if cams is not None:
+                    _render_frame(take_dir, frame, i, scan, builder.atlas, cams)
+                bar.update(1)
+            takes_meta.append({"split": split, "take": take_dir.name, "frames": len(frames),
+                               **asdict(spec)})  # fmt: skip
+    bar.close()
+    seconds = time.perf_counter() - start
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    summary = {"config": asdict(cfg), "style": builder.style, "takes": takes_meta,
+               "num_takes": total, "seconds": round(seconds, 2), "bytes": size}  # fmt: skip
+    (out / "synth.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _render_setup(take_dir: Path, first_frame: np.ndarray, cfg: SynthConfig, n: int):
+    from xavatar.render.camera import orbit_cameras
+
+    w, h = round(800 * cfg.image_scale), round(1200 * cfg.image_scale)
+    center = first_frame.mean(0)
+    height = first_frame[:, 1].max() - first_frame[:, 1].min()
+    k, ext = orbit_cameras(center, radius=6.0, height=0.6 * height, count=100, width=w, height_px=h)
+    per_frame = ext[(np.arange(n) + 25) % 100]  # frame i uses camera (i + 25) mod 100
+    for sub in ("image", "depth", "mask"):
+        (take_dir / "render" / sub).mkdir(parents=True, exist_ok=True)
+    np.savez(take_dir / "render" / "cameras.npz", intrinsic=k, extrinsic=per_frame)
+    return k, per_frame, w, h
+
+
+def _render_frame(take_dir, frame, i, scan: ScanMesh, atlas, cams) -> None:
+    import imageio.v3 as iio
+
+    from xavatar.render.camera import Camera
+    from xavatar.render.raycast import render_mesh
+
+    k, ext, w, h = cams
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    r = render_mesh(mesh, Camera(k, ext[i], w, h), face_uvs=scan.uvs[scan.faces], atlas=atlas)
+    iio.imwrite(take_dir / "render" / "image" / f"color_{frame:06d}.png", r.color)
+    write_depth(take_dir / "render" / "depth" / f"depth_{frame:06d}.tiff", r.depth)
+    iio.imwrite(
+        take_dir / "render" / "mask" / f"mask_{frame:06d}.png", r.mask.astype(np.uint8) * 255
+    )

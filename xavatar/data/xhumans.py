@@ -1,0 +1,360 @@
+"""Readers and writers for the X-Humans subject layout (SPEC §3) and our open-body-model variant.
+
+```
+<subject>/
+  gender.txt  mean_shape_smplx.npy          SMPL-X subjects
+  body_model.json                           open-body-model subjects (docs/data-format.md)
+  train|test/<Take>/
+    meshes_pkl/mesh-fXXXXX.pkl               {vertices, normals, uvs, faces}
+    meshes_pkl/atlas-fXXXXX.pkl              (H, W, 3) uint8 texture atlas
+    SMPLX/mesh-fXXXXX_smplx.pkl (+ .ply)     SMPL-X registration
+    ANNY/mesh-fXXXXX_anny.pkl (+ .ply)       Anny registration (ours)
+    render/image/color_XXXXXX.png  render/depth/depth_XXXXXX.tiff  render/cameras.npz
+  derived, written beside the originals (never replacing them):
+    meshes_ply/mesh-fXXXXX.ply               scan with per-vertex colours baked from the atlas
+    pcl/pcl-fXXXXX.ply                       coloured point cloud with normals, from RGB-D
+```
+
+Every reader validates what it reads and raises :class:`DataError` with one line naming the
+file and the problem.
+"""
+
+import json
+import pickle
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xavatar.errors import DataError
+
+SPLITS = ("train", "test")
+SUBJECT_FORMAT = "xavatar-subject"
+SUBJECT_FORMAT_VERSION = 1
+_MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
+
+#: SMPL-X registration keys and their sizes in the X-Humans pkl files.
+SMPLX_KEYS = {
+    "global_orient": 3, "transl": 3, "body_pose": 63, "left_hand_pose": 45,
+    "right_hand_pose": 45, "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3,
+    "expression": 10, "betas": 10,
+}  # fmt: skip
+
+
+@dataclass
+class ScanMesh:
+    """One scan: vertices (V, 3) float32 m, faces (F, 3) int64, normals (V, 3), uvs (V, 2)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    uvs: np.ndarray | None = None
+
+
+def _load_pickle(path: Path):
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f, encoding="latin1")
+    except FileNotFoundError:
+        raise DataError(f"missing file {path}") from None
+    except Exception as exc:
+        raise DataError(f"{path} is not a readable pickle ({type(exc).__name__}: {exc})") from exc
+
+
+def _array(path: Path, data: dict, key: str, cols: int | None, dtype, rows: int | None = None):
+    if key not in data:
+        raise DataError(f"{path}: missing key {key!r}")
+    try:
+        a = np.asarray(data[key], dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path}: {key} is not numeric ({exc})") from exc
+    if cols is not None and (a.ndim != 2 or a.shape[1] != cols):
+        raise DataError(f"{path}: {key} must have shape (N, {cols}), got {a.shape}")
+    if rows is not None and a.shape[0] != rows:
+        raise DataError(f"{path}: {key} has {a.shape[0]} rows, expected {rows}")
+    if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+        raise DataError(f"{path}: {key} contains NaN/inf")
+    return a
+
+
+def read_scan_pkl(path: str | Path) -> ScanMesh:
+    path = Path(path)
+    data = _load_pickle(path)
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a dict with vertices/normals/uvs/faces")
+    v = _array(path, data, "vertices", 3, np.float32)
+    f = _array(path, data, "faces", 3, np.int64)
+    if len(v) == 0 or len(f) == 0:
+        raise DataError(f"{path}: empty mesh")
+    if f.min() < 0 or f.max() >= len(v):
+        raise DataError(f"{path}: face indices outside 0..{len(v) - 1}")
+    n = _array(path, data, "normals", 3, np.float32, len(v)) if "normals" in data else None
+    uv = _array(path, data, "uvs", 2, np.float32, len(v)) if "uvs" in data else None
+    return ScanMesh(v, f, n, uv)
+
+
+def write_scan_pkl(path: str | Path, mesh: ScanMesh) -> None:
+    data = {"vertices": mesh.vertices.astype(np.float32), "faces": mesh.faces.astype(np.int64)}
+    if mesh.normals is not None:
+        data["normals"] = mesh.normals.astype(np.float32)
+    if mesh.uvs is not None:
+        data["uvs"] = mesh.uvs.astype(np.float32)
+    with open(path, "wb") as f:
+        pickle.dump(data, f, protocol=4)
+
+
+def read_atlas_pkl(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    atlas = np.asarray(_load_pickle(path))
+    if atlas.ndim != 3 or atlas.shape[2] not in (3, 4) or atlas.dtype != np.uint8:
+        raise DataError(
+            f"{path}: atlas must be an (H, W, 3) uint8 image, got {atlas.shape} {atlas.dtype}"
+        )
+    return atlas[..., :3]
+
+
+def write_atlas_pkl(path: str | Path, atlas: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        pickle.dump(np.ascontiguousarray(atlas[..., :3], dtype=np.uint8), f, protocol=4)
+
+
+def bake_vertex_colors(uvs: np.ndarray, atlas: np.ndarray) -> np.ndarray:
+    """Per-vertex colours (V, 3) uint8 from uvs (V, 2) and the atlas (row 0 = v = 1, so the image
+    is flipped top-bottom before indexing, as the official preprocessing does)."""
+    from xavatar.render.raycast import sample_atlas
+
+    return np.clip(sample_atlas(atlas, uvs) + 0.5, 0, 255).astype(np.uint8)
+
+
+def read_params_pkl(path: str | Path, sizes: dict[str, int]) -> dict[str, np.ndarray]:
+    """A registration pkl (X-Humans SMPL-X or our Anny files) → {key: (size,) float32}."""
+    path = Path(path)
+    data = _load_pickle(path)
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a dict of parameters")
+    out = {}
+    for key, size in sizes.items():
+        if key not in data:
+            raise DataError(f"{path}: missing parameter {key!r}")
+        try:
+            a = np.asarray(data[key], dtype=np.float32).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{path}: {key} is not numeric ({exc})") from exc
+        if a.size != size:
+            raise DataError(f"{path}: {key} has {a.size} values, expected {size}")
+        if not np.isfinite(a).all():
+            raise DataError(f"{path}: {key} contains NaN/inf")
+        out[key] = a
+    return out
+
+
+def write_params_pkl(path: str | Path, params: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as f:
+        pickle.dump({k: np.asarray(v, np.float32) for k, v in params.items()}, f, protocol=4)
+
+
+def read_cameras(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``render/cameras.npz`` → intrinsic (3, 3), extrinsic (N, 4, 4) world → camera (OpenCV)."""
+    path = Path(path)
+    try:
+        data = np.load(path)
+        k, e = np.asarray(data["intrinsic"], float), np.asarray(data["extrinsic"], float)
+    except FileNotFoundError:
+        raise DataError(f"missing file {path}") from None
+    except KeyError as exc:
+        raise DataError(f"{path}: missing {exc}") from None
+    except Exception as exc:
+        raise DataError(f"{path} is not a readable cameras.npz ({exc})") from exc
+    if k.shape != (3, 3) or e.ndim != 3 or e.shape[1:] != (4, 4):
+        raise DataError(
+            f"{path}: expected intrinsic (3, 3) and extrinsic (N, 4, 4), got {k.shape}, {e.shape}"
+        )
+    if not (np.isfinite(k).all() and np.isfinite(e).all()):
+        raise DataError(f"{path}: cameras contain NaN/inf")
+    return k, e
+
+
+def read_depth(path: str | Path) -> np.ndarray:
+    import tifffile
+
+    try:
+        d = np.asarray(tifffile.imread(path), np.float32)
+    except FileNotFoundError:
+        raise DataError(f"missing file {path}") from None
+    except Exception as exc:
+        raise DataError(f"{path} is not a readable depth TIFF ({exc})") from exc
+    if d.ndim != 2:
+        raise DataError(f"{path}: depth must be a single-channel image, got shape {d.shape}")
+    return d
+
+
+def write_depth(path: str | Path, depth: np.ndarray) -> None:
+    import tifffile
+
+    tifffile.imwrite(path, depth.astype(np.float32), compression="zlib")
+
+
+def read_color(path: str | Path) -> np.ndarray:
+    import imageio.v3 as iio
+
+    try:
+        img = np.asarray(iio.imread(path))
+    except FileNotFoundError:
+        raise DataError(f"missing file {path}") from None
+    except Exception as exc:
+        raise DataError(f"{path} is not a readable image ({exc})") from exc
+    if img.ndim != 3 or img.shape[2] < 3:
+        raise DataError(f"{path}: expected an RGB image, got shape {img.shape}")
+    return img[..., :3].astype(np.uint8)
+
+
+# ---- subjects ------------------------------------------------------------------------------
+
+
+@dataclass
+class Take:
+    """One sequence folder (``train/Take1``): its frame ids and where each file lives."""
+
+    path: Path
+    split: str
+    frames: list[int]
+    params_dir: str  # "SMPLX" or "ANNY"
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    def mesh_file(self, frame: int) -> Path:
+        return self.path / "meshes_pkl" / f"mesh-f{frame:05d}.pkl"
+
+    def atlas_file(self, frame: int) -> Path:
+        return self.path / "meshes_pkl" / f"atlas-f{frame:05d}.pkl"
+
+    def params_file(self, frame: int) -> Path:
+        suffix = self.params_dir.lower()
+        return self.path / self.params_dir / f"mesh-f{frame:05d}_{suffix}.pkl"
+
+    def registration_ply(self, frame: int) -> Path:
+        return self.params_file(frame).with_suffix(".ply")
+
+    def colored_ply(self, frame: int) -> Path:
+        return self.path / "meshes_ply" / f"mesh-f{frame:05d}.ply"
+
+    def color_image(self, frame: int) -> Path:
+        return self.path / "render" / "image" / f"color_{frame:06d}.png"
+
+    def depth_image(self, frame: int) -> Path:
+        return self.path / "render" / "depth" / f"depth_{frame:06d}.tiff"
+
+    @property
+    def cameras_file(self) -> Path:
+        return self.path / "render" / "cameras.npz"
+
+
+def _frame_ids(folder: Path, pattern: re.Pattern) -> list[int]:
+    return sorted(int(m.group(1)) for p in folder.iterdir() if (m := pattern.match(p.name)))
+
+
+@dataclass
+class Subject:
+    """A subject folder in the X-Humans layout (SMPL-X or Anny registrations).
+
+    ``body_model``: "smplx" or "anny"; ``shape``: mean SMPL-X betas (10,) or Anny phenotype (6,);
+    ``gender``: from gender.txt (SMPL-X) or body_model.json.
+    """
+
+    root: Path
+    body_model: str
+    shape: np.ndarray
+    gender: str
+    takes: dict[str, list[Take]]
+    meta: dict
+
+    @staticmethod
+    def open(root: str | Path) -> "Subject":
+        root = Path(root)
+        if not root.is_dir():
+            raise DataError(f"subject folder {root} does not exist")
+        splits = [s for s in SPLITS if (root / s).is_dir()]
+        if not splits:
+            raise DataError(f"{root} is not a subject folder: it has neither train/ nor test/")
+        meta: dict = {}
+        if (root / "body_model.json").is_file():
+            try:
+                meta = json.loads((root / "body_model.json").read_text())
+            except json.JSONDecodeError as exc:
+                raise DataError(f"{root / 'body_model.json'} is not valid JSON ({exc})") from exc
+            body_model, shape, gender = _check_subject_meta(root / "body_model.json", meta)
+        elif (root / "mean_shape_smplx.npy").is_file():
+            body_model = "smplx"
+            try:
+                shape = np.load(root / "mean_shape_smplx.npy").astype(np.float32).reshape(-1)
+            except Exception as exc:
+                raise DataError(f"{root / 'mean_shape_smplx.npy'} is not readable ({exc})") from exc
+            if shape.size != 10 or not np.isfinite(shape).all():
+                raise DataError(f"{root / 'mean_shape_smplx.npy'}: expected 10 finite betas")
+            gender_file = root / "gender.txt"
+            gender = gender_file.read_text().strip() if gender_file.is_file() else "neutral"
+        else:
+            raise DataError(
+                f"{root}: no body model description — expected mean_shape_smplx.npy (SMPL-X "
+                "subject) or body_model.json (open-body-model subject)"
+            )
+        params_dir = "ANNY" if body_model == "anny" else "SMPLX"
+        takes = {s: _open_takes(root / s, s, params_dir) for s in splits}
+        return Subject(root, body_model, shape, gender, takes, meta)
+
+    def all_takes(self, split: str) -> list[Take]:
+        if split not in self.takes:
+            raise DataError(f"{self.root} has no {split}/ split")
+        return self.takes[split]
+
+
+def _check_subject_meta(path: Path, meta: dict) -> tuple[str, np.ndarray, str]:
+    if meta.get("format") != SUBJECT_FORMAT:
+        raise DataError(f"{path}: 'format' must be {SUBJECT_FORMAT!r}")
+    version = meta.get("version")
+    if version != SUBJECT_FORMAT_VERSION:
+        raise DataError(
+            f"{path}: unsupported version {version!r} (this xavatar reads {SUBJECT_FORMAT_VERSION})"
+        )
+    body_model = meta.get("body_model")
+    if body_model not in ("anny", "smplx"):
+        raise DataError(f"{path}: body_model must be 'anny' or 'smplx', got {body_model!r}")
+    try:
+        shape = np.asarray(meta["shape"], np.float32).reshape(-1)
+    except (KeyError, TypeError, ValueError):
+        raise DataError(f"{path}: 'shape' must be a list of numbers") from None
+    want = 6 if body_model == "anny" else 10
+    if shape.size != want or not np.isfinite(shape).all():
+        raise DataError(f"{path}: 'shape' must hold {want} finite values for {body_model}")
+    return body_model, shape, str(meta.get("gender", "neutral"))
+
+
+def _open_takes(split_dir: Path, split: str, params_dir: str) -> list[Take]:
+    takes = []
+    suffix = params_dir.lower()
+    params_re = re.compile(rf"^mesh-f(\d+)_{suffix}\.pkl$")
+    for take_dir in sorted(p for p in split_dir.iterdir() if p.is_dir()):
+        meshes = take_dir / "meshes_pkl"
+        regs = take_dir / params_dir
+        if not meshes.is_dir():
+            raise DataError(f"{take_dir}: missing meshes_pkl/ folder")
+        if not regs.is_dir():
+            raise DataError(f"{take_dir}: missing {params_dir}/ registration folder")
+        mesh_ids = _frame_ids(meshes, _MESH_RE)
+        reg_ids = _frame_ids(regs, params_re)
+        if not mesh_ids:
+            raise DataError(f"{meshes}: no mesh-fXXXXX.pkl frames")
+        if mesh_ids != reg_ids:
+            only_mesh = sorted(set(mesh_ids) - set(reg_ids))[:5]
+            only_reg = sorted(set(reg_ids) - set(mesh_ids))[:5]
+            raise DataError(
+                f"{take_dir}: {len(mesh_ids)} scans but {len(reg_ids)} {params_dir} files "
+                f"(frames without registration: {only_mesh}; without scan: {only_reg})"
+            )
+        takes.append(Take(take_dir, split, mesh_ids, params_dir))
+    if not takes:
+        raise DataError(f"{split_dir}: no take folders")
+    return takes
