@@ -51,3 +51,28 @@ def random_params(body, batch_size=3, scale=0.3, seed=0, expression=True):
         else:
             p.expression.copy_(torch.randn(p.expression.shape, generator=gen))
     return p
+
+
+@pytest.fixture(scope="session")
+def tiny_subject(tmp_path_factory, anny_body):
+    """A small clothed synthetic subject with RGB-D renders (2 train + 2 test takes)."""
+    from xavatar.data.synth.config import SynthConfig
+    from xavatar.data.synth.subject import synthesize_subject
+
+    out = tmp_path_factory.mktemp("subject")
+    cfg = SynthConfig(train_takes=2, test_takes=2, frames=4, test_frames=3, atlas_size=128,
+                      rgbd=True, image_scale=0.4)  # fmt: skip
+    synthesize_subject(out, cfg, force=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def minimal_subject(tmp_path_factory, anny_body):
+    from xavatar.data.synth.config import SynthConfig
+    from xavatar.data.synth.subject import synthesize_subject
+
+    out = tmp_path_factory.mktemp("minimal")
+    cfg = SynthConfig(minimal=True, train_takes=1, test_takes=1, frames=3, test_frames=2,
+                      atlas_size=64, seed=3)  # fmt: skip
+    synthesize_subject(out, cfg, force=True)
+    return out

@@ -7,10 +7,11 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
+from xavatar.data.synth.config import SynthConfig
 from xavatar.errors import XAvatarError
 
 log = logging.getLogger("xavatar")
@@ -89,9 +90,41 @@ def demo(
     )
 
 
+def synth(
+    out: Path,
+    config: Annotated[SynthConfig, tyro.conf.arg(name="")] = SynthConfig(),  # noqa: B008
+    force: bool = False,
+) -> None:
+    """Write a synthetic subject in the X-Humans layout from the open Anny body model.
+
+    A clothed, textured subject (loose striped shirt, trousers, shoes, hair; pose-dependent
+    folds) with train and test takes whose body motions, hand gestures and facial expressions
+    are disjoint; per frame a watertight scan (meshes_pkl/), its texture atlas, the Anny
+    registration (ANNY/), and with --rgbd a colour + depth render and cameras.  --minimal writes
+    a minimally-clothed subject (the body surface itself).
+
+    Args:
+        out: subject folder to create (must be empty unless --force).
+        force: write into a non-empty folder.
+    """
+    from xavatar.data.synth.subject import synthesize_subject
+
+    summary = synthesize_subject(out, config, force=force)
+    frames = sum(t["frames"] for t in summary["takes"])
+    log.info(
+        "synth: %d takes, %d frames in %.1f s, %.1f MB, written to %s",
+        summary["num_takes"],
+        frames,
+        summary["seconds"],
+        summary["bytes"] / 1e6,
+        out,
+    )
+
+
 COMMANDS = {
     "body": body,
     "demo": demo,
+    "synth": synth,
 }
 
 

@@ -358,3 +358,88 @@ def _open_takes(split_dir: Path, split: str, params_dir: str) -> list[Take]:
     if not takes:
         raise DataError(f"{split_dir}: no take folders")
     return takes
+
+
+# ---- derived data, cached beside the originals ----------------------------------------------
+
+
+def colored_scan(take: Take, frame: int):
+    """The scan of ``frame`` as a trimesh with per-vertex colours baked from its atlas.
+
+    Cached as ``meshes_ply/mesh-fXXXXX.ply`` next to ``meshes_pkl/`` (the original files are
+    never touched); a stale or unreadable cache file is rebuilt.
+    """
+    import trimesh
+
+    ply = take.colored_ply(frame)
+    src = take.mesh_file(frame)
+    if ply.is_file() and ply.stat().st_mtime >= src.stat().st_mtime:
+        try:
+            return trimesh.load(ply, process=False)
+        except Exception:
+            pass  # rebuild below
+    scan = read_scan_pkl(src)
+    if scan.uvs is None:
+        raise DataError(f"{src}: no 'uvs' to bake colours from")
+    atlas = read_atlas_pkl(take.atlas_file(frame))
+    colors = bake_vertex_colors(scan.uvs, atlas)
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, vertex_normals=scan.normals,
+                           vertex_colors=colors, process=False)  # fmt: skip
+    ply.parent.mkdir(exist_ok=True)
+    tmp = ply.with_suffix(".tmp.ply")
+    mesh.export(tmp)
+    tmp.replace(ply)
+    return mesh
+
+
+def rgbd_point_cloud(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Back-projected point cloud of ``frame``'s RGB-D render: points (N, 3), colours (N, 3)
+    uint8, normals (N, 3) facing the camera.  Cached as ``pcl/pcl-fXXXXX.ply``."""
+    import trimesh
+
+    from xavatar.render.backproject import backproject
+    from xavatar.render.camera import Camera
+
+    cache = take.path / "pcl" / f"pcl-f{frame:05d}.ply"
+    if cache.is_file():
+        try:
+            pc = trimesh.load(cache, process=False)
+            normals = np.asarray(
+                pc.metadata["_ply_raw"]["vertex"]["data"][["nx", "ny", "nz"]].tolist()
+            )
+            return np.asarray(pc.vertices), np.asarray(pc.colors)[:, :3], normals
+        except Exception:
+            pass
+    k, ext = read_cameras(take.cameras_file)
+    index = take.frames.index(frame)
+    if index >= len(ext):
+        raise DataError(f"{take.cameras_file}: {len(ext)} extrinsics for {len(take.frames)} frames")
+    depth = read_depth(take.depth_image(frame))
+    color = read_color(take.color_image(frame))
+    if color.shape[:2] != depth.shape:
+        raise DataError(f"{take.color_image(frame)}: image {color.shape[:2]} ≠ depth {depth.shape}")
+    cam = Camera(k, ext[index], depth.shape[1], depth.shape[0])
+    points, colors, normals = backproject(depth, cam, color)
+    cache.parent.mkdir(exist_ok=True)
+    _write_point_ply(cache, points, colors, normals)
+    return points, colors, normals
+
+
+def _write_point_ply(path: Path, points, colors, normals) -> None:
+    """Binary PLY with x y z nx ny nz red green blue."""
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"),
+             ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]  # fmt: skip
+    data = np.empty(len(points), dtype)
+    for i, k in enumerate("xyz"):
+        data[k] = points[:, i]
+        data["n" + k] = normals[:, i]
+    for i, k in enumerate(("red", "green", "blue")):
+        data[k] = colors[:, i]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dtype]
+    header += ["end_header", ""]
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        f.write("\n".join(header).encode())
+        f.write(data.tobytes())
+    tmp.replace(path)

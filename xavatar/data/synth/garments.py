@@ -86,8 +86,8 @@ def garment_masks(body: AnnyBody) -> GarmentMasks:
     rel = v - head_c
     scalp = _smoothstep((head - 0.3) / 0.5) * (1 - skin * (v[:, 1] < eye_y + 0.05))
     back = _smoothstep((0.02 - rel[:, 2]) / 0.08)  # 0 at the face … 1 at the back of the head
-    hairline = (eye_y + 0.055) * (1 - back) + (eye_y - 0.11) * back  # longer at the back
-    hair = scalp * _smoothstep((v[:, 1] - hairline) / 0.05)
+    hairline = (eye_y + 0.04) * (1 - back) + (eye_y - 0.11) * back  # longer at the back
+    hair = scalp * _smoothstep((v[:, 1] - hairline) / 0.035)
     hair *= 1 - 0.8 * _smoothstep((np.abs(rel[:, 0]) - 0.06) / 0.015) * (1 - back)  # ears
     return GarmentMasks(
         *(np.asarray(x, np.float32) for x in (shirt, pants, hair, shoes, sleeve, leg))

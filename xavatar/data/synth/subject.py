@@ -11,7 +11,7 @@ the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from xavatar.body.anny_backend import AnnyBody
 from xavatar.data.params import params_to_dicts
+from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.garments import clothing_displacement, garment_masks
 from xavatar.data.synth.motions import TEST_PROGRAM, TRAIN_PROGRAM, Rig, poses_to_params, take_poses
 from xavatar.data.synth.texture import paint_atlas, subject_texcoords
@@ -36,36 +37,6 @@ from xavatar.data.xhumans import (
 from xavatar.errors import XAvatarError
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class SynthConfig:
-    """Options of a synthetic subject (defaults: a 2-core-CPU-sized subject, ~100 frames)."""
-
-    seed: int = 0
-    """Random seed; the same seed gives the same subject, byte for byte."""
-    minimal: bool = False
-    """Minimally clothed: the scan is the body surface itself (no clothes or hair)."""
-    phenotype: tuple[float, float, float, float, float, float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
-    """Anny shape: gender, age, muscle, weight, height, proportions, each in [0, 1]."""
-    train_takes: int = 3
-    """Number of train takes (at most 4)."""
-    test_takes: int = 2
-    """Number of test takes (at most 3)."""
-    frames: int = 24
-    """Frames per train take."""
-    test_frames: int = 16
-    """Frames per test take."""
-    atlas_size: int = 512
-    """Texture atlas side in pixels (X-Humans: 1024)."""
-    rgbd: bool = False
-    """Also render a colour + depth image per frame (800 × 1200 × image_scale, FoV 30°)."""
-    image_scale: float = 1.0
-    """Scale of the RGB-D image size relative to the official 800 × 1200."""
-    noise_mm: float = 0.0
-    """Gaussian scan noise along the normal, standard deviation in mm."""
-    holes: int = 0
-    """Number of 4 cm holes punched into each scan (then scans are no longer watertight)."""
 
 
 def _check(cfg: SynthConfig) -> None:

@@ -1,0 +1,161 @@
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from xavatar.body.lbs import axis_angle_to_matrix
+from xavatar.data.params import params_from_dicts, params_to_dicts, read_amass_npz, read_take_params
+from xavatar.data.xhumans import (
+    SMPLX_KEYS,
+    ScanMesh,
+    Subject,
+    read_atlas_pkl,
+    read_cameras,
+    read_depth,
+    read_params_pkl,
+    read_scan_pkl,
+    write_atlas_pkl,
+    write_depth,
+    write_params_pkl,
+    write_scan_pkl,
+)
+from xavatar.errors import DataError
+
+
+@pytest.fixture
+def subject_copy(tiny_subject, tmp_path):
+    dst = tmp_path / "subject"
+    shutil.copytree(tiny_subject, dst)
+    return dst
+
+
+def test_round_trips_preserve_every_field(tmp_path, anny_body):
+    rng = np.random.default_rng(0)
+    f32 = np.float32
+    v, n = rng.normal(size=(50, 3)).astype(f32), rng.normal(size=(50, 3)).astype(f32)
+    scan = ScanMesh(v, rng.integers(0, 50, (80, 3)), n, rng.random((50, 2)).astype(f32))
+    write_scan_pkl(tmp_path / "m.pkl", scan)
+    back = read_scan_pkl(tmp_path / "m.pkl")
+    for k in ("vertices", "faces", "normals", "uvs"):
+        assert np.array_equal(getattr(back, k), getattr(scan, k)), k
+    atlas = rng.integers(0, 255, (16, 8, 3), dtype=np.uint8)
+    write_atlas_pkl(tmp_path / "a.pkl", atlas)
+    assert np.array_equal(read_atlas_pkl(tmp_path / "a.pkl"), atlas)
+    depth = rng.random((12, 9)).astype(np.float32)
+    write_depth(tmp_path / "d.tiff", depth)
+    assert np.array_equal(read_depth(tmp_path / "d.tiff"), depth)
+    smplx = {k: rng.normal(size=n).astype(np.float32) for k, n in SMPLX_KEYS.items()}
+    write_params_pkl(tmp_path / "p.pkl", smplx)
+    back = read_params_pkl(tmp_path / "p.pkl", SMPLX_KEYS)
+    assert all(np.array_equal(back[k], smplx[k]) for k in SMPLX_KEYS)
+    p = anny_body.zero_params(2)
+    p.body_pose.normal_()
+    p.expression.uniform_()
+    dicts = params_to_dicts(p)
+    again = params_from_dicts(dicts, anny_body)
+    for k in (
+        "global_orient",
+        "transl",
+        "body_pose",
+        "left_hand_pose",
+        "jaw_pose",
+        "eye_pose",
+        "expression",
+    ):
+        assert torch.equal(getattr(again, k), getattr(p, k)), k
+
+
+def test_cameras_are_read_and_checked(subject_copy):
+    take = Subject.open(subject_copy).takes["train"][0]
+    k, ext = read_cameras(take.cameras_file)
+    assert k.shape == (3, 3) and ext.shape == (len(take.frames), 4, 4)
+    assert np.allclose(ext[:, :3, :3] @ ext[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    np.savez(take.cameras_file, intrinsic=np.eye(2), extrinsic=ext)
+    with pytest.raises(DataError, match=r"expected intrinsic \(3, 3\)"):
+        read_cameras(take.cameras_file)
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (
+            lambda s: shutil.rmtree(s / "train" / "Take1" / "ANNY"),
+            "missing ANNY/ registration folder",
+        ),
+        (
+            lambda s: (s / "train" / "Take1" / "ANNY" / "mesh-f00002_anny.pkl").unlink(),
+            r"4 scans but 3 ANNY files \(frames without registration: \[2\]",
+        ),
+        (lambda s: (s / "body_model.json").unlink(), "no body model description"),
+        (lambda s: (s / "body_model.json").write_text("{"), "not valid JSON"),
+        (
+            lambda s: (s / "body_model.json").write_text(
+                json.dumps({"format": "xavatar-subject", "version": 9})
+            ),
+            "unsupported version 9",
+        ),
+        (lambda s: [shutil.rmtree(s / d) for d in ("train", "test")], "neither train/ nor test/"),
+    ],
+)
+def test_subject_layout_errors(subject_copy, breakage, message):
+    breakage(subject_copy)
+    with pytest.raises(DataError, match=message):
+        Subject.open(subject_copy)
+
+
+def test_frame_file_errors(subject_copy, anny_body):
+    take = Subject.open(subject_copy).takes["train"][0]
+    p = take.params_file(1)
+    data = pickle.loads(p.read_bytes())
+    data["body_pose"][3] = np.nan
+    p.write_bytes(pickle.dumps(data))
+    with pytest.raises(DataError, match="body_pose contains NaN"):
+        read_take_params(take, anny_body)
+    data["body_pose"] = data["body_pose"][:10]
+    p.write_bytes(pickle.dumps(data))
+    with pytest.raises(DataError, match="body_pose has 10 values, expected 189"):
+        read_take_params(take, anny_body)
+    m = take.mesh_file(1)
+    m.write_bytes(b"\x80\x04garbage")
+    with pytest.raises(DataError, match="not a readable pickle"):
+        read_scan_pkl(m)
+    write_scan_pkl(m, ScanMesh(np.zeros((3, 3), np.float32), np.array([[0, 1, 5]])))
+    with pytest.raises(DataError, match="face indices outside"):
+        read_scan_pkl(m)
+    m.write_bytes(pickle.dumps({"vertices": np.zeros((3, 2)), "faces": np.zeros((1, 3), int)}))
+    with pytest.raises(DataError, match=r"vertices must have shape \(N, 3\)"):
+        read_scan_pkl(m)
+    write_atlas_pkl(take.atlas_file(1), np.zeros((4, 4, 3), np.uint8))
+    take.atlas_file(1).write_bytes(pickle.dumps(np.zeros((4, 4), np.float32)))
+    with pytest.raises(DataError, match="atlas must be"):
+        read_atlas_pkl(take.atlas_file(1))
+
+
+def test_amass_motion_is_converted_to_y_up(tmp_path, smplx_body):
+    t = 3
+    rng = np.random.default_rng(0)
+    data = {
+        "trans": rng.normal(size=(t, 3)), "root_orient": np.tile([np.pi / 2, 0, 0], (t, 1)),
+        "pose_body": np.zeros((t, 63)), "pose_hand": np.tile(smplx_body.hands_mean.numpy(), (t, 1)),
+        "pose_jaw": np.zeros((t, 3)), "pose_eye": np.zeros((t, 6)), "betas": np.zeros(16),
+    }  # fmt: skip
+    np.savez(tmp_path / "m.npz", **data)
+    p = read_amass_npz(tmp_path / "m.npz", smplx_body)
+    # a root rotated +90° about x in Z-up data is an unrotated body in Y-up
+    assert torch.allclose(
+        axis_angle_to_matrix(p.global_orient), torch.eye(3).expand(t, 3, 3), atol=1e-5
+    )
+    assert torch.allclose(p.left_hand_pose, torch.zeros(t, 45), atol=1e-6)  # absolute → relative
+    out = smplx_body(p)
+    # the whole body moved rigidly: pelvis = R_x(−90°)(rest pelvis + trans)
+    rx = axis_angle_to_matrix(torch.tensor([-np.pi / 2, 0, 0]).float())
+    rest_pelvis = smplx_body(smplx_body.zero_params(1)).joints[0, 0]
+    want = (rest_pelvis + torch.from_numpy(data["trans"]).float()) @ rx.T
+    assert torch.allclose(out.joints[:, 0], want, atol=1e-5)
+    del data["pose_body"]
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(DataError, match="missing 'pose_body'"):
+        read_amass_npz(tmp_path / "bad.npz", smplx_body)

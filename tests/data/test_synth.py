@@ -1,0 +1,139 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from xavatar.body import PartLabel, create_body_model
+from xavatar.data.params import read_take_params
+from xavatar.data.synth.config import SynthConfig
+from xavatar.data.synth.subject import synthesize_subject
+from xavatar.data.xhumans import (
+    Subject,
+    colored_scan,
+    read_atlas_pkl,
+    read_scan_pkl,
+    rgbd_point_cloud,
+)
+from xavatar.errors import XAvatarError
+
+
+def test_subject_loads_through_readers(tiny_subject, anny_body):
+    s = Subject.open(tiny_subject)
+    assert s.body_model == "anny" and s.shape.shape == (6,)
+    assert [t.name for t in s.takes["train"]] == ["Take1", "Take2"]
+    assert [len(t.frames) for t in s.takes["test"]] == [3, 3]
+    take = s.takes["train"][0]
+    params = read_take_params(take, anny_body)
+    assert params.batch_size == 4
+    scan = read_scan_pkl(take.mesh_file(1))
+    atlas = read_atlas_pkl(take.atlas_file(1))
+    assert atlas.shape == (128, 128, 3) and scan.uvs is not None
+    merged = trimesh.Trimesh(scan.vertices, scan.faces)  # merges UV-seam duplicates
+    assert merged.is_watertight
+    mesh = colored_scan(take, 1)
+    assert take.colored_ply(1).exists() and take.mesh_file(1).exists()
+    assert mesh.visual.vertex_colors.shape[0] == len(scan.vertices)
+
+
+def test_clothing_is_not_the_body_and_deforms_with_pose(tiny_subject, anny_body):
+    s = Subject.open(tiny_subject)
+    take = s.takes["train"][1]  # squat: knees and hips flex over the take
+    params = read_take_params(take, anny_body)
+    body = anny_body(params).vertices.detach().numpy()
+    index = np.load(tiny_subject / "scan_to_body.npy")
+    offsets = []
+    for i, f in enumerate(take.frames):
+        scan = read_scan_pkl(take.mesh_file(f))
+        offsets.append(np.linalg.norm(scan.vertices - body[i][index], axis=1))
+    offsets = np.stack(offsets)
+    labels = anny_body.part_labels.numpy()[index]
+    torso = labels == PartLabel.BODY
+    assert np.median(offsets[:, torso]) > 0.005  # clothes, shoes and hair stand off the body
+    assert np.percentile(offsets[:, torso], 90) > 0.015
+    hands = labels == PartLabel.LEFT_HAND
+    assert np.median(offsets[:, hands]) < 1e-4  # hands are bare skin
+    change = offsets.max(0) - offsets.min(0)  # over the squat cycle
+    assert change[torso].max() > 0.004  # pose-dependent folds / hem, not a rigid offset
+
+
+def test_depth_backprojection_lies_on_the_scan(tiny_subject):
+    take = Subject.open(tiny_subject).takes["train"][0]
+    points, colors, normals = rgbd_point_cloud(take, 2)
+    scan = read_scan_pkl(take.mesh_file(2))
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    pick = np.random.default_rng(0).choice(len(points), min(2000, len(points)), replace=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, points[pick])
+    assert len(points) > 1000
+    assert np.percentile(dist, 95) <= 2e-3
+    assert (take.path / "pcl" / "pcl-f00002.ply").exists()
+    again = rgbd_point_cloud(take, 2)
+    assert np.allclose(again[0], points, atol=1e-6) and (again[1] == colors).all()
+
+
+def test_minimal_mode_registration_reproduces_scan_exactly(minimal_subject, anny_body):
+    s = Subject.open(minimal_subject)
+    body = create_body_model("anny", shape=torch.as_tensor(s.shape))
+    index = np.load(minimal_subject / "scan_to_body.npy")
+    for take in s.takes["train"] + s.takes["test"]:
+        posed = body(read_take_params(take, body)).vertices.detach().numpy()
+        for i, f in enumerate(take.frames):
+            scan = read_scan_pkl(take.mesh_file(f))
+            assert np.abs(scan.vertices - posed[i][index]).max() < 1e-5
+
+
+def test_train_and_test_poses_are_disjoint_and_expressive(tiny_subject, anny_body):
+    s = Subject.open(tiny_subject)
+
+    def stacked(split):
+        ps = [read_take_params(t, anny_body) for t in s.takes[split]]
+        keys = ("body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "expression")
+        return {k: torch.cat([getattr(p, k) for p in ps]) for k in keys}
+
+    train, test = stacked("train"), stacked("test")
+    full_train = torch.cat(list(train.values()), 1)
+    full_test = torch.cat(list(test.values()), 1)
+    assert torch.cdist(full_test, full_train).min() > 0.3  # no test frame repeats a train pose
+    for key in ("left_hand_pose", "right_hand_pose", "expression", "jaw_pose"):
+        assert train[key].std(0).max() > 0.05, f"{key} does not vary over the train takes"
+    meta = json.loads((tiny_subject / "synth.json").read_text())
+    train_moves = {t["body"] for t in meta["takes"] if t["split"] == "train"}
+    test_moves = {t["body"] for t in meta["takes"] if t["split"] == "test"}
+    assert not train_moves & test_moves
+    train_gestures = {g for t in meta["takes"] if t["split"] == "train" for g in t["gestures"]}
+    test_gestures = {g for t in meta["takes"] if t["split"] == "test" for g in t["gestures"]}
+    assert not train_gestures & test_gestures
+
+
+def test_synth_is_deterministic(tmp_path, anny_body):
+    cfg = SynthConfig(train_takes=1, test_takes=1, frames=2, test_frames=2, atlas_size=32, seed=7)
+    a, b = tmp_path / "a", tmp_path / "b"
+    synthesize_subject(a, cfg)
+    synthesize_subject(b, cfg)
+    for f in sorted(a.rglob("*.pkl")):
+        assert f.read_bytes() == (b / f.relative_to(a)).read_bytes(), f
+    other = tmp_path / "c"
+    synthesize_subject(other, SynthConfig(**{**cfg.__dict__, "seed": 8}))
+    pa = read_scan_pkl(a / "train/Take1/meshes_pkl/mesh-f00001.pkl")
+    pc = read_scan_pkl(other / "train/Take1/meshes_pkl/mesh-f00001.pkl")
+    assert np.abs(pa.vertices - pc.vertices).max() > 1e-4
+
+
+def test_noise_and_holes_options(tmp_path, anny_body):
+    cfg = SynthConfig(train_takes=1, test_takes=1, frames=2, test_frames=2, atlas_size=32,
+                      minimal=True, noise_mm=2.0, holes=3)  # fmt: skip
+    synthesize_subject(tmp_path / "n", cfg)
+    scan = read_scan_pkl(tmp_path / "n/train/Take1/meshes_pkl/mesh-f00001.pkl")
+    assert not trimesh.Trimesh(scan.vertices, scan.faces).is_watertight
+
+
+def test_synth_refuses_non_empty_folder_and_bad_options(tmp_path):
+    (tmp_path / "mine.txt").write_text("keep")
+    with pytest.raises(XAvatarError, match="not empty"):
+        synthesize_subject(tmp_path, SynthConfig())
+    assert (tmp_path / "mine.txt").read_text() == "keep"
+    with pytest.raises(XAvatarError, match="train-takes"):
+        synthesize_subject(tmp_path / "x", SynthConfig(train_takes=9))
+    with pytest.raises(XAvatarError, match="phenotype"):
+        synthesize_subject(tmp_path / "y", SynthConfig(phenotype=(2, 0, 0, 0, 0, 0)))

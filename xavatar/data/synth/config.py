@@ -1,0 +1,33 @@
+"""Options of ``xavatar synth`` (kept free of heavy imports so the CLI starts fast)."""
+
+from dataclasses import dataclass
+
+
+@dataclass
+class SynthConfig:
+    """Options of a synthetic subject (defaults: a 2-core-CPU-sized subject, ~100 frames)."""
+
+    seed: int = 0
+    """Random seed; the same seed gives the same subject, byte for byte."""
+    minimal: bool = False
+    """Minimally clothed: the scan is the body surface itself (no clothes or hair)."""
+    phenotype: tuple[float, float, float, float, float, float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
+    """Anny shape: gender, age, muscle, weight, height, proportions, each in [0, 1]."""
+    train_takes: int = 3
+    """Number of train takes (at most 4)."""
+    test_takes: int = 2
+    """Number of test takes (at most 3)."""
+    frames: int = 24
+    """Frames per train take."""
+    test_frames: int = 16
+    """Frames per test take."""
+    atlas_size: int = 512
+    """Texture atlas side in pixels (X-Humans: 1024)."""
+    rgbd: bool = False
+    """Also render a colour + depth image per frame (800 × 1200 × image_scale, FoV 30°)."""
+    image_scale: float = 1.0
+    """Scale of the RGB-D image size relative to the official 800 × 1200."""
+    noise_mm: float = 0.0
+    """Gaussian scan noise along the normal, standard deviation in mm."""
+    holes: int = 0
+    """Number of 4 cm holes punched into each scan (then scans are no longer watertight)."""
