@@ -159,3 +159,38 @@ def test_amass_motion_is_converted_to_y_up(tmp_path, smplx_body):
     np.savez(tmp_path / "bad.npz", **data)
     with pytest.raises(DataError, match="missing 'pose_body'"):
         read_amass_npz(tmp_path / "bad.npz", smplx_body)
+
+
+def test_smplx_layout_subject(tmp_path, smplx_body):
+    """A subject in the real X-Humans SMPL-X layout loads and its parameters pose the body."""
+    root = tmp_path / "00099"
+    take = root / "train" / "Take1"
+    (take / "meshes_pkl").mkdir(parents=True)
+    (take / "SMPLX").mkdir()
+    np.save(root / "mean_shape_smplx.npy", np.zeros(10, np.float32))
+    (root / "gender.txt").write_text("female\n")
+    rng = np.random.default_rng(1)
+    frames = [11, 12]
+    written = []
+    for f in frames:
+        d = {k: (rng.normal(size=n) * 0.2).astype(np.float32) for k, n in SMPLX_KEYS.items()}
+        written.append(d)
+        write_params_pkl(take / "SMPLX" / f"mesh-f{f:05d}_smplx.pkl", d)
+        p = params_from_dicts([d], smplx_body)
+        v = smplx_body(p).vertices[0].detach().numpy()
+        write_scan_pkl(
+            take / "meshes_pkl" / f"mesh-f{f:05d}.pkl", ScanMesh(v, smplx_body.faces.numpy())
+        )
+    s = Subject.open(root)
+    assert s.body_model == "smplx" and s.gender == "female"
+    t = s.takes["train"][0]
+    assert t.frames == frames and t.params_file(11).name == "mesh-f00011_smplx.pkl"
+    params = read_take_params(t, smplx_body)
+    assert torch.allclose(params.eye_pose[1, :3], torch.from_numpy(written[1]["leye_pose"]))
+    assert torch.allclose(params.left_hand_pose[0], torch.from_numpy(written[0]["left_hand_pose"]))
+    posed = smplx_body(params).vertices.detach().numpy()
+    assert np.abs(posed[1] - read_scan_pkl(t.mesh_file(12)).vertices).max() < 1e-5
+    with pytest.raises(DataError, match="need the anny body model"):
+        from xavatar.data.params import ANNY_FIELDS
+
+        params_from_dicts([{k: np.zeros(3) for k in ANNY_FIELDS}], smplx_body)
