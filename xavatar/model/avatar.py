@@ -1,0 +1,154 @@
+"""The avatar: canonical occupancy + texture fields and a learned forward deformer.
+
+All geometry is in the xavatar world frame; canonical space is the body model's star pose.
+Shapes: B frames, N points, I init bones, C condition size.
+"""
+
+import torch
+from torch import Tensor, nn
+
+from xavatar.body.base import BodyModel
+from xavatar.body.parts import GROUP_OF_PART, PartLabel
+from xavatar.model.config import ModelConfig
+from xavatar.model.deformer import ForwardDeformer
+from xavatar.model.networks import ImplicitMLP
+from xavatar.model.skinning import MLPSkinningField, VoxelSkinningField
+
+#: Occupancy logit given to candidates that did not converge (X-Avatar: −100).
+INVALID_LOGIT = -100.0
+
+
+def _part_boxes(body: BodyModel, cfg: ModelConfig):
+    """Voxel-grid boxes: the canonical body bbox, then both hands and the head."""
+    v = body.canonical_vertices.detach().cpu()
+    labels = body.part_labels.cpu()
+    pad = 0.05
+    boxes = [(v.min(0).values - pad, v.max(0).values + pad, cfg.voxel_body_res)]
+    for lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND):
+        p = v[labels == lab]
+        boxes.append((p.min(0).values - 0.03, p.max(0).values + 0.03, cfg.voxel_part_res))
+    p = v[(labels == PartLabel.FACE) | (labels == PartLabel.EYES_MOUTH)]
+    boxes.append((p.min(0).values - 0.04, p.max(0).values + 0.04, cfg.voxel_part_res))
+    return boxes
+
+
+class XAvatar(nn.Module):
+    """Geometry field f_occ(x_c, θ_b, ψ), texture field f_rgb(x_c, n_d, F, θ_b, ψ), deformer.
+
+    The body model supplies the kinematic tree, bone groups and the canonical bounding box; it
+    is not stored (build the avatar with the same body model to load a checkpoint).
+    """
+
+    def __init__(self, cfg: ModelConfig, body: BodyModel) -> None:
+        super().__init__()
+        self.cfg = cfg
+        cond_dim = body.condition_dim
+        self.shape_net = ImplicitMLP(
+            3, 1, cfg.shape_width, cfg.shape_depth, frequencies=cfg.frequencies, cond_dim=cond_dim,
+            cond_embed=cfg.cond_embed, skip=cfg.shape_skip, geometric_init="occupancy",
+        )  # fmt: skip
+        self.color_net = ImplicitMLP(
+            6, 3, cfg.color_width, cfg.color_depth, frequencies=cfg.frequencies,
+            cond_dim=cfg.cond_embed + cfg.shape_width, cond_embed=0, skip=cfg.color_skip,
+        )  # fmt: skip
+        if cfg.skinning == "mlp":
+            field = MLPSkinningField(body.parents, cfg.skin_width, cfg.skin_depth)
+        elif cfg.skinning == "voxel":
+            field = VoxelSkinningField(body.parents, _part_boxes(body, cfg))
+        else:
+            raise ValueError(f"unknown skinning field {cfg.skinning!r}")
+        self.deformer = ForwardDeformer(
+            field, cfg.broyden_steps, cfg.broyden_tolerance, cfg.broyden_divergence, cfg.chunk
+        )
+        for g, idx in body.bone_groups.items():
+            self.register_buffer(f"group_{g}", idx.clone(), persistent=False)
+        v = body.canonical_vertices.detach()
+        center = (v.min(0).values + v.max(0).values) / 2
+        half = (v.max(0).values - v.min(0).values).max() / 2 * 1.3
+        self.register_buffer("bbox_min", center - half)
+        self.register_buffer("bbox_max", center + half)
+
+    def bones(self, group: str) -> Tensor:
+        return getattr(self, f"group_{group}")
+
+    # ---- canonical space -----------------------------------------------------------------
+    def canonical_occupancy(self, xc: Tensor, cond: Tensor) -> Tensor:
+        """Occupancy logits at canonical points xc (B, …, 3) for conditions cond (B, C)."""
+        c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
+        return self.shape_net(xc, c)[..., 0]
+
+    def normals_and_color(
+        self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
+        """Deformed-space normals n_d (B, N, 3) and colours (B, N, 3) in [0, 1] at canonical xc.
+
+        n_d = −normalise(J⁻ᵀ ∇_xc f): the occupancy gradient mapped through the inverse
+        skinning Jacobian (occupancy grows inward, so the outward normal is its negative)."""
+        with torch.enable_grad():
+            x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
+            c = cond[:, None, :]
+            logit, embedded, feature = self.shape_net(x, c, return_features=True)
+            grad = torch.autograd.grad(logit.sum(), x, create_graph=create_graph)[0]
+            _, jac = self.deformer.jacobian(x, tfs)
+            if not create_graph:
+                jac = jac.detach()
+            n = torch.linalg.solve(jac.transpose(-1, -2), grad.unsqueeze(-1)).squeeze(-1)
+            normals = -n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        rgb = None
+        if color:
+            cond_rgb = torch.cat([embedded.expand(*feature.shape[:-1], -1), feature], dim=-1)
+            rgb = torch.sigmoid(self.color_net(torch.cat([x, normals], dim=-1), cond_rgb))
+        return normals, rgb
+
+    # ---- deformed space ------------------------------------------------------------------
+    def query(
+        self,
+        xd: Tensor,
+        cond: Tensor,
+        tfs: Tensor,
+        labels: Tensor | None = None,
+        differentiable: bool = False,
+    ) -> dict[str, Tensor]:
+        """Occupancy of deformed points.
+
+        xd (B, N, 3), cond (B, C), tfs (B, J, 4, 4) canonical → posed; labels (N,) part labels
+        or None (every point then starts from the "full" bone set).  Each point's candidates are
+        max-pooled over its init bones (non-converged candidates count as logit −100); with
+        ``differentiable`` the chosen root gets implicit-differentiation gradients.
+        Returns logits (B, N), xc (B, N, 3), converged (B, N) bool.
+        """
+        b, n, _ = xd.shape
+        groups: dict[str, Tensor] = {}
+        if labels is None:
+            groups["full"] = torch.arange(n, device=xd.device)
+        else:
+            for lab in torch.unique(labels).tolist():
+                g = GROUP_OF_PART[PartLabel(lab)]
+                idx = (labels == lab).nonzero().squeeze(-1)
+                groups[g] = torch.cat([groups[g], idx]) if g in groups else idx
+        logits = xd.new_empty(b, n)
+        xc = xd.new_empty(b, n, 3)
+        ok = torch.empty(b, n, dtype=torch.bool, device=xd.device)
+        for group, idx in groups.items():
+            cand, conv, res = self.deformer.search(xd[:, idx], tfs, self.bones(group))
+            with torch.no_grad():
+                occ = self.canonical_occupancy(cand, cond)  # (B, n, I)
+                occ = torch.where(conv, occ, torch.full_like(occ, INVALID_LOGIT))
+                # no converged candidate: fall back to the smallest residual
+                best = torch.where(conv.any(-1), occ.argmax(-1), res.argmin(-1))
+            chosen = torch.gather(cand, 2, best[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
+            good = conv.any(-1)
+            if differentiable:
+                chosen = self.deformer.implicit_correction(chosen, tfs)
+                value = self.canonical_occupancy(chosen, cond)
+            else:
+                with torch.no_grad():
+                    value = self.canonical_occupancy(chosen, cond)
+            value = torch.where(good, value, torch.full_like(value, INVALID_LOGIT))
+            if differentiable:  # keep the graph: assemble out of place
+                logits = logits.index_copy(1, idx, value)
+                xc = xc.index_copy(1, idx, chosen)
+            else:
+                logits[:, idx], xc[:, idx] = value, chosen
+            ok[:, idx] = good
+        return {"logits": logits, "xc": xc, "converged": ok}

@@ -1,0 +1,114 @@
+"""SNARF-style forward deformer: learned skinning, Broyden correspondence search with
+part-aware initialisation, and implicit differentiation (seed §2.4, reference §3).
+
+Shapes: B frames, N points, I initial bones, J bones; M = B·N·I flattened candidates.
+"""
+
+import torch
+from torch import Tensor, nn
+
+from xavatar.model.broyden import broyden
+
+
+class ForwardDeformer(nn.Module):
+    """x_d = Σ_j w_j(x_c) B_j x_c with a learned weight field, and its inverse by root finding.
+
+    Args:
+        skinning: a skinning field (``weights(xc (…, 3)) → (…, J)``).
+        max_steps, tolerance, divergence: Broyden settings (X-Avatar: 50, 1e-5 m, 1).
+        chunk: maximum number of candidates solved at once (bounds memory).
+    """
+
+    def __init__(
+        self,
+        skinning: nn.Module,
+        max_steps: int = 50,
+        tolerance: float = 1e-5,
+        divergence: float = 1.0,
+        chunk: int = 200_000,
+    ) -> None:
+        super().__init__()
+        self.skinning = skinning
+        self.max_steps, self.tolerance, self.divergence, self.chunk = (
+            max_steps, tolerance, divergence, chunk)  # fmt: skip
+
+    def weights(self, xc: Tensor) -> Tensor:
+        return self.skinning(xc)
+
+    @staticmethod
+    def _blend(weights: Tensor, tfs: Tensor, batch: Tensor) -> Tensor:
+        """Per-row blended 3×4 transforms: weights (K, J), tfs (B, J, 4, 4), batch (K,) → (K, 3, 4).
+
+        Rows are grouped by frame so no (K, J, 4, 4) tensor is ever built."""
+        flat = tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
+        out = weights.new_empty(weights.shape[0], 12)
+        for b in torch.unique(batch).tolist():
+            rows = batch == b
+            out[rows] = weights[rows] @ flat[b]
+        return out.view(-1, 3, 4)
+
+    def forward_skinning(self, xc: Tensor, tfs: Tensor) -> Tensor:
+        """Canonical points xc (B, N, 3) → deformed (B, N, 3) with the learned weights."""
+        w = self.weights(xc)  # (B, N, J)
+        blended = torch.einsum("bnj,bjk->bnk", w, tfs[:, :, :3, :].flatten(-2)).unflatten(
+            -1, (3, 4)
+        )
+        return (blended[..., :3] @ xc.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+
+    @torch.no_grad()
+    def search(self, xd: Tensor, tfs: Tensor, bones: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Canonical candidates for deformed points.
+
+        xd (B, N, 3), tfs (B, J, 4, 4), bones (I,) init bone indices →
+        xc (B, N, I, 3), converged (B, N, I) bool, residual (B, N, I).
+        Each candidate starts at B_i⁻¹ x_d (rigid inverse of init bone i).
+        """
+        b, n, _ = xd.shape
+        i = bones.numel()
+        inv = torch.linalg.inv(tfs[:, bones])  # (B, I, 4, 4)
+        x0 = (inv[:, None, :, :3, :3] @ xd[:, :, None, :, None]).squeeze(-1) + inv[
+            :, None, :, :3, 3
+        ]
+        x0 = x0.reshape(-1, 3)
+        target = xd[:, :, None, :].expand(b, n, i, 3).reshape(-1, 3)
+        batch = torch.arange(b, device=xd.device).repeat_interleave(n * i)
+        out_x = torch.empty_like(x0)
+        out_ok = torch.empty(x0.shape[0], dtype=torch.bool, device=xd.device)
+        out_res = torch.empty(x0.shape[0], device=xd.device)
+        for start in range(0, x0.shape[0], self.chunk):
+            sl = slice(start, start + self.chunk)
+            xs, ts, bs = x0[sl], target[sl], batch[sl]
+
+            def residual(x, rows, ts=ts, bs=bs):
+                m = self._blend(self.weights(x), tfs, bs[rows])
+                return (m[:, :, :3] @ x.unsqueeze(-1)).squeeze(-1) + m[:, :, 3] - ts[rows]
+
+            # initial inverse Jacobian: inverse of the blended rotation (ignores ∂w/∂x, as the
+            # official evaluation mode; Broyden's updates correct it)
+            m0 = self._blend(self.weights(xs), tfs, bs)
+            j_inv = torch.linalg.inv(m0[:, :, :3])
+            res = broyden(residual, xs, j_inv, self.max_steps, self.tolerance, self.divergence)
+            out_x[sl], out_ok[sl], out_res[sl] = res.x, res.converged, res.residual
+        return out_x.view(b, n, i, 3), out_ok.view(b, n, i), out_res.view(b, n, i)
+
+    def jacobian(self, xc: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor]:
+        """Exact ∂x_d/∂x_c (incl. ∂w/∂x) at xc (B, N, 3) → (x_d (B, N, 3), J (B, N, 3, 3)).
+
+        x_d keeps its graph to the skinning parameters; J is built with create_graph so losses
+        on normals reach the skinning field."""
+        with torch.enable_grad():
+            x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
+            xd = self.forward_skinning(x, tfs)
+            rows = [
+                torch.autograd.grad(xd[..., k].sum(), x, retain_graph=True, create_graph=True)[0]
+                for k in range(3)
+            ]
+        return xd, torch.stack(rows, dim=-2)
+
+    def implicit_correction(self, xc_star: Tensor, tfs: Tensor) -> Tensor:
+        """Attach gradients to roots: returns x_c with the value of ``xc_star`` (B, N, 3) and
+        dx_c/dθ = −J⁻¹ ∂x_d/∂θ (implicit function theorem), θ = skinning params and tfs."""
+        x = xc_star.detach().requires_grad_(True)
+        xd, jac = self.jacobian(x, tfs)
+        j_inv = torch.linalg.inv(jac.detach())
+        return xc_star.detach() - (j_inv @ (xd - xd.detach()).unsqueeze(-1)).squeeze(-1)
