@@ -125,7 +125,7 @@ class VoxelSkinningField(nn.Module):
         self.register_buffer("box_max", torch.stack(hi))
 
     def _sample(self, k: int, xc: Tensor) -> Tensor:
-        """Trilinear logits of grid k at points (N, 3) → (N, C); outside points clamp to the border."""
+        """Trilinear logits of grid k at points (N, 3) → (N, C); outside points use the border."""
         u = (xc - self.box_min[k]) / (self.box_max[k] - self.box_min[k]) * 2 - 1  # [-1, 1]
         grid = u[None, :, None, None, :]  # (1, N, 1, 1, 3) as (x→W, y→H, z→D)
         out = F.grid_sample(
