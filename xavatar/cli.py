@@ -121,8 +121,57 @@ def synth(
     )
 
 
+def train(
+    data: Path,
+    out: Path,
+    mode: Literal["scan", "rgbd"] = "scan",
+    body: Literal["anny", "smplx"] | None = None,
+    body_model_dir: Path | None = None,
+    preset: str = "quick",
+    max_steps: int | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+    resume: bool = False,
+    force: bool = False,
+) -> None:
+    """Learn an avatar from a subject's posed scans (X-Humans layout).
+
+    Writes OUT/config.json, OUT/checkpoints/last.pt, OUT/log.csv (losses, s/it, points/s) and
+    OUT/val.csv (held-out occupancy accuracy on the test takes).  Multi-GPU: launch with
+    `torchrun --nproc-per-node K -m xavatar.cli train ...` (PyTorch DDP).
+
+    Args:
+        data: subject folder (train/ and test/ takes).
+        out: run folder (must be empty unless --resume or --force).
+        mode: scan (occupancy from textured scans); rgbd is a later issue.
+        body: body model; default: the one the subject is registered with.
+        body_model_dir: folder with SMPLX_<GENDER>.npz (smplx subjects).
+        preset: quick (2-core CPU, minutes) or paper (the published sizes, GPU).
+        max_steps: stop after this many steps (default: the preset's).
+        device: cpu or cuda.
+        seed: random seed (sampling and initialisation).
+        resume: continue the run in OUT from its last checkpoint.
+        force: restart into a non-empty OUT.
+    """
+    from xavatar.train.trainer import train as run_training
+
+    s = run_training(data, out, mode=mode, body=body, body_model_dir=body_model_dir,
+                     preset=preset, max_steps=max_steps, device=device, seed=seed,
+                     resume=resume, force=force)  # fmt: skip
+    log.info(
+        "train: %d steps, %.1f s, median %.2f s/it, loss %.4f → %.4f, held-out accuracy %s",
+        s["steps"],
+        s["seconds"],
+        s["s_per_it"] or 0,
+        s["first_loss"] or 0,
+        s["last_loss"] or 0,
+        f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a",
+    )
+
+
 COMMANDS = {
     "body": body,
+    "train": train,
     "demo": demo,
     "synth": synth,
 }

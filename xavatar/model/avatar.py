@@ -12,23 +12,26 @@ from xavatar.body.parts import GROUP_OF_PART, PartLabel
 from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP
+from xavatar.model.prior import BodySDFPrior
 from xavatar.model.skinning import MLPSkinningField, VoxelSkinningField
 
 #: Occupancy logit given to candidates that did not converge (X-Avatar: −100).
 INVALID_LOGIT = -100.0
 
 
-def _part_boxes(body: BodyModel, cfg: ModelConfig):
+def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
     """Voxel-grid boxes: the canonical body bbox, then both hands and the head."""
+    body_res = cfg.prior_body_res if prior else cfg.voxel_body_res
+    part_res = cfg.prior_part_res if prior else cfg.voxel_part_res
     v = body.canonical_vertices.detach().cpu()
     labels = body.part_labels.cpu()
     pad = 0.05
-    boxes = [(v.min(0).values - pad, v.max(0).values + pad, cfg.voxel_body_res)]
+    boxes = [(v.min(0).values - pad, v.max(0).values + pad, body_res)]
     for lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND):
         p = v[labels == lab]
-        boxes.append((p.min(0).values - 0.03, p.max(0).values + 0.03, cfg.voxel_part_res))
+        boxes.append((p.min(0).values - 0.03, p.max(0).values + 0.03, part_res))
     p = v[(labels == PartLabel.FACE) | (labels == PartLabel.EYES_MOUTH)]
-    boxes.append((p.min(0).values - 0.04, p.max(0).values + 0.04, cfg.voxel_part_res))
+    boxes.append((p.min(0).values - 0.04, p.max(0).values + 0.04, part_res))
     return boxes
 
 
@@ -45,8 +48,19 @@ class XAvatar(nn.Module):
         cond_dim = body.condition_dim
         self.shape_net = ImplicitMLP(
             3, 1, cfg.shape_width, cfg.shape_depth, frequencies=cfg.frequencies, cond_dim=cond_dim,
-            cond_embed=cfg.cond_embed, skip=cfg.shape_skip, geometric_init="occupancy",
+            cond_embed=cfg.cond_embed, skip=cfg.shape_skip,
+            geometric_init=None if cfg.geometry_prior == "body" else "occupancy",
         )  # fmt: skip
+        self.prior = None
+        if cfg.geometry_prior == "body":
+            # a residual on top of the body: default init, zero bias (a ±1 logit ≈ ±3 mm start)
+            with torch.no_grad():
+                self.shape_net.layers[-1].bias.zero_()
+            faces = body.faces.cpu().numpy()
+            self.prior = BodySDFPrior(body.canonical_vertices.detach().cpu().numpy(), faces,
+                                      _part_boxes(body, cfg, prior=True))  # fmt: skip
+        elif cfg.geometry_prior != "none":
+            raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
         self.color_net = ImplicitMLP(
             6, 3, cfg.color_width, cfg.color_depth, frequencies=cfg.frequencies,
             cond_dim=cfg.cond_embed + cfg.shape_width, cond_embed=0, skip=cfg.color_skip,
@@ -75,7 +89,8 @@ class XAvatar(nn.Module):
     def canonical_occupancy(self, xc: Tensor, cond: Tensor) -> Tensor:
         """Occupancy logits at canonical points xc (B, …, 3) for conditions cond (B, C)."""
         c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
-        return self.shape_net(xc, c)[..., 0]
+        logit = self.shape_net(xc, c)[..., 0]
+        return logit if self.prior is None else logit + self.prior(xc)
 
     def normals_and_color(
         self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False
@@ -88,8 +103,10 @@ class XAvatar(nn.Module):
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
             c = cond[:, None, :]
             logit, embedded, feature = self.shape_net(x, c, return_features=True)
+            if self.prior is not None:
+                logit = logit + self.prior(x)[..., None]
             grad = torch.autograd.grad(logit.sum(), x, create_graph=create_graph)[0]
-            _, jac = self.deformer.jacobian(x, tfs)
+            _, jac = self.deformer.jacobian(x, tfs, create_graph=create_graph)
             if not create_graph:
                 jac = jac.detach()
             n = torch.linalg.solve(jac.transpose(-1, -2), grad.unsqueeze(-1)).squeeze(-1)

@@ -30,6 +30,10 @@ class ModelConfig:
     """Body grid resolution (D=z, H=y, W=x) of the voxel skinning field."""
     voxel_part_res: tuple[int, int, int] = (16, 16, 16)
     """Resolution of each hand / head grid of the voxel skinning field."""
+    geometry_prior: str = "none"
+    """"none" (X-Avatar: plain MLP, geometric init) or "body" (MLP residual on the body's SDF)."""
+    prior_body_res: tuple[int, int, int] = (48, 96, 64)
+    prior_part_res: tuple[int, int, int] = (40, 40, 40)
     broyden_steps: int = 50
     broyden_tolerance: float = 1e-5
     broyden_divergence: float = 1.0
@@ -48,6 +52,8 @@ class TrainConfig:
     """Std of the Gaussian offsets of near-surface samples (m)."""
     lr: float = 1e-3
     grad_clip: float = 0.1
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up (X-Avatar: none)."""
     rgb_start: int = 3_000
     """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
     normal_points: int = 500
@@ -84,7 +90,7 @@ class Preset:
     @staticmethod
     def from_dict(d: dict) -> "Preset":
         model = dict(d["model"])
-        for k in ("voxel_body_res", "voxel_part_res"):
+        for k in ("voxel_body_res", "voxel_part_res", "prior_body_res", "prior_part_res"):
             model[k] = tuple(model[k])
         return Preset(d["name"], d["description"], ModelConfig(**model), TrainConfig(**d["train"]))
 
@@ -103,6 +109,7 @@ PRESETS: dict[str, Preset] = {
             color_depth=3,
             color_skip=None,
             skinning="voxel",
+            geometry_prior="body",
             broyden_steps=30,
             chunk=60_000,
         ),  # fmt: skip
@@ -115,7 +122,8 @@ PRESETS: dict[str, Preset] = {
             color_points=300,
             grad_clip=1.0,
             lr=2e-3,
-            init_steps=300,
+            warmup_steps=30,
+            init_steps=0,
             log_every=10,
             checkpoint_every=100,
             val_every=100,

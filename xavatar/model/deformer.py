@@ -75,23 +75,30 @@ class ForwardDeformer(nn.Module):
         out_x = torch.empty_like(x0)
         out_ok = torch.empty(x0.shape[0], dtype=torch.bool, device=xd.device)
         out_res = torch.empty(x0.shape[0], device=xd.device)
+        pre = self.skinning.pre_blend(tfs) if hasattr(self.skinning, "pre_blend") else None
+
+        def blended(x, rows_batch):
+            if pre is not None:  # voxel field: interpolate pre-blended transforms (exact)
+                return self.skinning.blended_at(pre, x, rows_batch)
+            return self._blend(self.weights(x), tfs, rows_batch)
+
         for start in range(0, x0.shape[0], self.chunk):
             sl = slice(start, start + self.chunk)
             xs, ts, bs = x0[sl], target[sl], batch[sl]
 
             def residual(x, rows, ts=ts, bs=bs):
-                m = self._blend(self.weights(x), tfs, bs[rows])
+                m = blended(x, bs[rows])
                 return (m[:, :, :3] @ x.unsqueeze(-1)).squeeze(-1) + m[:, :, 3] - ts[rows]
 
             # initial inverse Jacobian: inverse of the blended rotation (ignores ∂w/∂x, as the
             # official evaluation mode; Broyden's updates correct it)
-            m0 = self._blend(self.weights(xs), tfs, bs)
+            m0 = blended(xs, bs)
             j_inv = torch.linalg.inv(m0[:, :, :3])
             res = broyden(residual, xs, j_inv, self.max_steps, self.tolerance, self.divergence)
             out_x[sl], out_ok[sl], out_res[sl] = res.x, res.converged, res.residual
         return out_x.view(b, n, i, 3), out_ok.view(b, n, i), out_res.view(b, n, i)
 
-    def jacobian(self, xc: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor]:
+    def jacobian(self, xc: Tensor, tfs: Tensor, create_graph: bool = True) -> tuple[Tensor, Tensor]:
         """Exact ∂x_d/∂x_c (incl. ∂w/∂x) at xc (B, N, 3) → (x_d (B, N, 3), J (B, N, 3, 3)).
 
         x_d keeps its graph to the skinning parameters; J is built with create_graph so losses
@@ -100,7 +107,9 @@ class ForwardDeformer(nn.Module):
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
             xd = self.forward_skinning(x, tfs)
             rows = [
-                torch.autograd.grad(xd[..., k].sum(), x, retain_graph=True, create_graph=True)[0]
+                torch.autograd.grad(
+                    xd[..., k].sum(), x, retain_graph=True, create_graph=create_graph
+                )[0]
                 for k in range(3)
             ]
         return xd, torch.stack(rows, dim=-2)
@@ -109,6 +118,6 @@ class ForwardDeformer(nn.Module):
         """Attach gradients to roots: returns x_c with the value of ``xc_star`` (B, N, 3) and
         dx_c/dθ = −J⁻¹ ∂x_d/∂θ (implicit function theorem), θ = skinning params and tfs."""
         x = xc_star.detach().requires_grad_(True)
-        xd, jac = self.jacobian(x, tfs)
+        xd, jac = self.jacobian(x, tfs, create_graph=False)
         j_inv = torch.linalg.inv(jac.detach())
         return xc_star.detach() - (j_inv @ (xd - xd.detach()).unsqueeze(-1)).squeeze(-1)

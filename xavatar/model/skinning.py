@@ -39,7 +39,13 @@ class HierarchicalSoftmax(nn.Module):
         self.levels = [
             torch.tensor([c for c in range(j) if depth[c] == d]) for d in range(1, max(depth) + 1)
         ]
-        self.level_parents = [torch.tensor([parents[c] for c in lv.tolist()]) for lv in self.levels]
+        ancestors = torch.zeros(j, j)  # ancestors[j, a] = 1 if a ≠ root lies on root → j
+        for c in range(1, j):
+            a = c
+            while a > 0:
+                ancestors[c, a] = 1.0
+                a = parents[a]
+        self.register_buffer("ancestors", ancestors, persistent=False)
         self.register_buffer(
             "parent_index", torch.tensor([max(p, 0) for p in parents]), persistent=False
         )
@@ -47,11 +53,23 @@ class HierarchicalSoftmax(nn.Module):
         self.num_bones = j
 
     def forward(self, logits: Tensor) -> Tensor:
+        """Log-space form: log w_j = Σ_{a on the path to j} term_a + log σ(s_j), with
+        term_a = log(1 − σ(s_parent(a))) + log share_a, computed as one matmul with the
+        ancestor matrix (``forward_reference`` is the plain level-by-level product)."""
         j = self.num_bones
         stop_logit, branch = logits[..., :j], logits[..., j:]
-        stop = torch.sigmoid(stop_logit)
-        stop = torch.where(self.is_leaf, torch.ones_like(stop), stop)
-        # softmax of branch logits among siblings (children of the same parent)
+        log_stop = torch.where(self.is_leaf, torch.zeros_like(stop_logit), -F.softplus(-stop_logit))
+        log_go = torch.where(
+            self.is_leaf, torch.full_like(stop_logit, -1e4), -F.softplus(stop_logit)
+        )
+        log_share = self._log_share(branch)
+        term = log_go.index_select(-1, self.parent_index) + log_share
+        term = torch.cat([torch.zeros_like(term[..., :1]), term[..., 1:]], dim=-1)  # root: log 1
+        log_reach = term @ self.ancestors.T.to(term.dtype)
+        return torch.exp(log_reach + log_stop)
+
+    def _log_share(self, branch: Tensor) -> Tensor:
+        """log softmax of branch logits among siblings (children of the same parent)."""
         parent = self.parent_index
         bmax = branch.detach().amax(-1, keepdim=True)
         e = torch.exp(branch - bmax)
@@ -59,16 +77,20 @@ class HierarchicalSoftmax(nn.Module):
             [torch.zeros_like(e[..., :1]), e[..., 1:]], dim=-1
         )  # the root has no siblings
         denom = torch.zeros_like(e).index_add_(-1, parent, e)
-        share = e / denom.index_select(-1, parent).clamp_min(1e-30)
-        reach = torch.zeros_like(stop)
-        reach[..., 0] = 1.0
-        for level, level_parents in zip(self.levels, self.level_parents, strict=True):
-            level, level_parents = level.to(reach.device), level_parents.to(reach.device)
-            value = (reach.index_select(-1, level_parents)
-                     * (1 - stop.index_select(-1, level_parents))
-                     * share.index_select(-1, level))  # fmt: skip
-            reach = reach.index_copy(-1, level, value)
-        return reach * stop
+        return branch - bmax - torch.log(denom.index_select(-1, parent).clamp_min(1e-30))
+
+    def forward_reference(self, logits: Tensor) -> Tensor:
+        """Slow, obviously-correct reference: reach probabilities level by level."""
+        j = self.num_bones
+        stop = torch.sigmoid(logits[..., :j])
+        stop = torch.where(self.is_leaf, torch.ones_like(stop), stop)
+        share = torch.exp(self._log_share(logits[..., j:]))
+        reach = [None] * j
+        reach[0] = torch.ones_like(stop[..., 0])
+        for c in range(1, j):
+            p = self.parents[c]
+            reach[c] = reach[p] * (1 - stop[..., p]) * share[..., c]
+        return torch.stack(reach, dim=-1) * stop
 
     def inverse(self, weights: Tensor, eps: float = 1e-6) -> Tensor:
         """Logits (…, 2J) whose hierarchical softmax reproduces ``weights`` (…, J) (≥ 0, Σ = 1)
@@ -100,61 +122,119 @@ class MLPSkinningField(nn.Module):
         return self.softmax(self.logits(xc))
 
 
+class VoxelGrids(nn.Module):
+    """Several axis-aligned voxel grids with trilinear interpolation; later boxes override
+    earlier ones where they contain the point (box 0 covers everything, border-clamped).
+
+    boxes: list of (min (3,), max (3,), resolution (D, H, W)) — D along z, H along y, W along x.
+    Values are stored per box as (D·H·W, C) rows, so interpolation gathers contiguous rows.
+    """
+
+    def __init__(self, boxes) -> None:
+        super().__init__()
+        self.res = [tuple(int(r) for r in res) for _, _, res in boxes]
+        self.register_buffer(
+            "box_min", torch.stack([torch.as_tensor(b[0], dtype=torch.float32) for b in boxes])
+        )
+        self.register_buffer(
+            "box_max", torch.stack([torch.as_tensor(b[1], dtype=torch.float32) for b in boxes])
+        )
+
+    def centers(self, k: int) -> Tensor:
+        """Voxel-corner positions of box k, (D·H·W, 3), in row order."""
+        d, h, w = self.res[k]
+        zs, ys, xs = (torch.linspace(0, 1, n) for n in (d, h, w))
+        zz, yy, xx = torch.meshgrid(zs, ys, xs, indexing="ij")
+        u = torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(self.box_min.device)
+        return self.box_min[k] + u * (self.box_max[k] - self.box_min[k])
+
+    def _interp(self, k: int, values: Tensor, x: Tensor) -> Tensor:
+        d, h, w = self.res[k]
+        size = torch.tensor([w, h, d], device=x.device, dtype=x.dtype)
+        u = (x - self.box_min[k]) / (self.box_max[k] - self.box_min[k]) * (size - 1)
+        u = torch.minimum(torch.maximum(u, torch.zeros_like(u)), size - 1)
+        i0 = torch.minimum(u.floor(), size - 2).long()
+        f = u - i0
+        out = 0
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    idx = ((i0[:, 2] + dz) * h + (i0[:, 1] + dy)) * w + (i0[:, 0] + dx)
+                    wt = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                          * (f[:, 2] if dz else 1 - f[:, 2]))  # fmt: skip
+                    out = out + values[idx] * wt[:, None]
+        return out
+
+    def interpolate(self, values: list[Tensor], x: Tensor) -> Tensor:
+        """values[k] (V_k, C), points x (N, 3) → (N, C)."""
+        out = self._interp(0, values[0], x)
+        for k in range(1, len(values)):
+            inside = ((x >= self.box_min[k]) & (x <= self.box_max[k])).all(-1)
+            if inside.any():
+                idx = inside.nonzero().squeeze(-1)
+                out = out.index_copy(0, idx, self._interp(k, values[k], x[idx]))
+        return out
+
+
 class VoxelSkinningField(nn.Module):
-    """Skinning logits on voxel grids (body + finer part boxes), trilinearly interpolated.
+    """Skinning weights on voxel grids (body + finer part boxes), trilinearly interpolated.
+
+    Each voxel stores hierarchical-softmax logits; the field at x is the trilinear blend of the
+    voxels' weight vectors (still ≥ 0 and summing to 1).  Because the blend is linear in the
+    weights, per-voxel *pre-blended* transforms Σ_j w_j B_j interpolate to exactly Σ_j w_j(x) B_j
+    — the Fast-SNARF trick that makes each Broyden step a 12-channel lookup.
 
     Args:
         parents: kinematic tree.
-        boxes: list of (min (3,), max (3,), resolution (D, H, W)) in canonical space; later boxes
-            override earlier ones where they contain the point (first box = the whole body).
+        boxes: list of (min (3,), max (3,), resolution (D, H, W)); box 0 = the whole body.
     """
 
-    def __init__(
-        self, parents: list[int], boxes: list[tuple[Tensor, Tensor, tuple[int, int, int]]]
-    ):
+    def __init__(self, parents: list[int], boxes) -> None:
         super().__init__()
         self.softmax = HierarchicalSoftmax(parents)
+        self.grids = VoxelGrids(boxes)
         channels = 2 * len(parents)
-        self.grids = nn.ParameterList()
-        lo, hi = [], []
-        for bmin, bmax, res in boxes:
-            self.grids.append(nn.Parameter(torch.zeros(1, channels, *res)))
-            lo.append(torch.as_tensor(bmin, dtype=torch.float32))
-            hi.append(torch.as_tensor(bmax, dtype=torch.float32))
-        self.register_buffer("box_min", torch.stack(lo))
-        self.register_buffer("box_max", torch.stack(hi))
-
-    def _sample(self, k: int, xc: Tensor) -> Tensor:
-        """Trilinear logits of grid k at points (N, 3) → (N, C); outside points use the border."""
-        u = (xc - self.box_min[k]) / (self.box_max[k] - self.box_min[k]) * 2 - 1  # [-1, 1]
-        grid = u[None, :, None, None, :]  # (1, N, 1, 1, 3) as (x→W, y→H, z→D)
-        out = F.grid_sample(
-            self.grids[k], grid, mode="bilinear", padding_mode="border", align_corners=True
+        self.logits = nn.ParameterList(
+            [nn.Parameter(torch.zeros(d * h * w, channels)) for d, h, w in self.grids.res]
         )
-        return out[0, :, :, 0, 0].T
+        self._cache: dict = {}
 
-    def logits(self, xc: Tensor) -> Tensor:
-        shape = xc.shape[:-1]
-        flat = xc.reshape(-1, 3)
-        out = self._sample(0, flat)
-        for k in range(1, len(self.grids)):
-            inside = ((flat >= self.box_min[k]) & (flat <= self.box_max[k])).all(-1)
-            if inside.any():
-                out = out.clone()
-                out[inside] = self._sample(k, flat[inside])
-        return (out * SOFT_BLEND).reshape(*shape, -1)
+    def voxel_weights(self) -> list[Tensor]:
+        """Per-voxel weights (V_k, J) for each box; recomputed only when parameters change."""
+        grad = torch.is_grad_enabled()
+        key = (tuple(p._version for p in self.logits), self.logits[0].device, self.logits[0].dtype)
+        hit = self._cache.get(grad)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        w = [self.softmax(p * SOFT_BLEND) for p in self.logits]
+        self._cache[grad] = (key, w)
+        return w
+
+    def clear_cache(self) -> None:
+        """Forget cached voxel weights (call once per training step, before the forward)."""
+        self._cache = {}
 
     def forward(self, xc: Tensor) -> Tensor:
-        return self.softmax(self.logits(xc))
+        shape = xc.shape[:-1]
+        out = self.grids.interpolate(self.voxel_weights(), xc.reshape(-1, 3))
+        return out.reshape(*shape, -1)
+
+    def pre_blend(self, tfs: Tensor) -> list[Tensor]:
+        """Per-voxel blended 3×4 transforms for frames tfs (B, J, 4, 4) → [(B, V_k, 12)]."""
+        flat = tfs[:, :, :3, :].flatten(-2)
+        return [torch.einsum("vj,bjc->bvc", w, flat) for w in self.voxel_weights()]
+
+    def blended_at(self, pre: list[Tensor], x: Tensor, batch: Tensor) -> Tensor:
+        """Σ_j w_j(x) B_j (K, 3, 4) for rows x (K, 3) of frames ``batch`` (K,)."""
+        out = x.new_empty(x.shape[0], 12)
+        for b in torch.unique(batch).tolist():
+            rows = (batch == b).nonzero().squeeze(-1)
+            out[rows] = self.grids.interpolate([p[b] for p in pre], x[rows])
+        return out.view(-1, 3, 4)
 
     @torch.no_grad()
     def fit_to(self, weight_fn) -> None:
         """Set every voxel to the logits of ``weight_fn(points (N, 3)) → weights (N, J)``."""
-        for k, grid in enumerate(self.grids):
-            d, h, w = grid.shape[2:]
-            zs, ys, xs = (torch.linspace(0, 1, n) for n in (d, h, w))
-            zz, yy, xx = torch.meshgrid(zs, ys, xs, indexing="ij")
-            u = torch.stack([xx, yy, zz], -1).reshape(-1, 3)
-            pts = self.box_min[k] + u * (self.box_max[k] - self.box_min[k])
-            logits = self.softmax.inverse(weight_fn(pts)) / SOFT_BLEND
-            grid.copy_(logits.T.reshape(1, -1, d, h, w))
+        for k, p in enumerate(self.logits):
+            p.copy_(self.softmax.inverse(weight_fn(self.grids.centers(k))) / SOFT_BLEND)
+        self._cache = {}

@@ -1,0 +1,94 @@
+import csv
+import os
+
+import pytest
+import torch
+
+from xavatar.cli import main
+from xavatar.errors import XAvatarError
+from xavatar.train.trainer import load_run, train
+
+SMALL = {"points_per_frame": 600, "normal_points": 40, "color_points": 100, "val_points": 1500,
+         "log_every": 1, "rgb_start": 2}  # fmt: skip
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.slow
+def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject, tmp_path):
+    out = tmp_path / "run"
+    s = train(tiny_subject, out, preset="quick", max_steps=60,
+              overrides={**SMALL, "val_every": 60})  # fmt: skip
+    rows = _rows(out / "log.csv")
+    losses = [float(r["total"]) for r in rows]
+    assert sum(losses[-8:]) / 8 < 0.8 * sum(losses[:8]) / 8
+    val = _rows(out / "val.csv")
+    assert float(val[-1]["occupancy_accuracy"]) > float(val[0]["occupancy_accuracy"]) + 0.01
+    assert s["s_per_it"] > 0 and float(rows[-1]["points_per_s"]) > 0
+    assert rows[-1]["rgb"] != "nan"  # the colour loss switched on at rgb_start
+    avatar, body, spec, step = load_run(out)  # the run folder alone rebuilds the avatar
+    assert step == 60 and spec.body == "anny" and spec.method == "xavatar"
+
+
+def test_resume_continues_from_the_same_step(tiny_subject, tmp_path):
+    out = tmp_path / "run"
+    train(tiny_subject, out, preset="quick", max_steps=2, overrides={**SMALL, "val_every": 100})
+    first = load_run(out)[3]
+    s = train(tiny_subject, out, max_steps=4, resume=True)
+    assert first == 2 and s["start_step"] == 2 and load_run(out)[3] == 4
+    steps = [int(r["step"]) for r in _rows(out / "log.csv")]
+    assert steps == [0, 1, 2, 3]
+    with pytest.raises(XAvatarError, match="not empty"):
+        train(tiny_subject, out, max_steps=1)
+
+
+def test_training_is_deterministic_with_a_seed(tiny_subject, tmp_path):
+    for name in ("a", "b"):
+        train(tiny_subject, tmp_path / name, preset="quick", max_steps=2, seed=5,
+              overrides={**SMALL, "val_every": 100})  # fmt: skip
+    a, b = (_rows(tmp_path / n / "log.csv") for n in ("a", "b"))
+    assert [r["total"] for r in a] == [r["total"] for r in b]
+
+
+def test_ddp_single_process(tiny_subject, tmp_path, monkeypatch):
+    """The DDP path (gloo, world size 1): the same engine a torchrun launch uses."""
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(29500 + os.getpid() % 1000))
+    torch.distributed.init_process_group("gloo", rank=0, world_size=1)
+    try:
+        s = train(tiny_subject, tmp_path / "ddp", preset="quick", max_steps=2,
+                  overrides={**SMALL, "val_every": 100})  # fmt: skip
+        assert s["steps"] == 2 and (tmp_path / "ddp" / "checkpoints" / "last.pt").exists()
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_bad_arguments_are_one_line_errors(tiny_subject, tmp_path, capsys):
+    cases = [
+        (["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r1")], "does not exist"),
+        (
+            ["--data", str(tiny_subject), "--out", str(tmp_path / "r2"), "--preset", "huge"],
+            "unknown preset",
+        ),
+        (
+            ["--data", str(tiny_subject), "--out", str(tmp_path / "r3"), "--device", "cuda"],
+            "no CUDA GPU",
+        ),
+        (
+            ["--data", str(tiny_subject), "--out", str(tmp_path / "r4"), "--mode", "rgbd"],
+            "not implemented",
+        ),
+        (
+            ["--data", str(tiny_subject), "--out", str(tmp_path / "r5"), "--resume"],
+            "no checkpoints",
+        ),
+    ]
+    if torch.cuda.is_available():
+        cases.pop(2)
+    for args, needle in cases:
+        assert main(["train", *args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err

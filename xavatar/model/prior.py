@@ -1,0 +1,68 @@
+"""Body-shape prior for the geometry field (our speed design for the ``quick`` preset).
+
+The canonical occupancy logit becomes  f(x) = f_mlp(x, θ_b, ψ) − k · sdf_body(x): the MLP learns
+a residual (clothes, hair, pose-dependent folds) on top of the subject-shaped body in the star
+pose, whose signed distance is precomputed on voxel grids (a coarse body grid plus fine grids
+over both hands and the head).  Training then starts from a correct naked body — fingers
+included — instead of spending thousands of steps rediscovering it, which a CPU cannot afford.
+The ``paper`` preset keeps X-Avatar's plain MLP with geometric initialisation.
+"""
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+from torch import Tensor, nn
+
+from xavatar.model.skinning import VoxelGrids
+
+#: Logit per metre of signed distance (1 cm outside → logit −3).
+PRIOR_SLOPE = 300.0
+
+
+class BodySDFPrior(nn.Module):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000):
+        super().__init__()
+        self.grids = VoxelGrids(boxes)
+        spec = np.ascontiguousarray(vertices, np.float32).tobytes()
+        spec += repr([tuple(b[2]) for b in boxes]).encode()
+        key = hashlib.sha1(spec).hexdigest()[:16]
+        cache = _cache_dir() / f"{key}.pt"
+        if cache.exists():
+            try:
+                stored = torch.load(cache, weights_only=True)
+                self.sdf = nn.ParameterList([nn.Parameter(v, requires_grad=False) for v in stored])
+                return
+            except Exception:
+                pass  # rebuild a corrupt cache entry
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        surface = np.concatenate([mesh.sample(samples, seed=0), vertices])
+        tree = cKDTree(surface)
+        values = []
+        for k in range(len(boxes)):
+            pts = self.grids.centers(k).cpu().numpy()
+            dist, _ = tree.query(pts, distance_upper_bound=0.1)
+            dist = np.minimum(dist, 0.1)  # truncated: far points are simply "outside"
+            inside = mesh.ray.contains_points(pts)
+            values.append(
+                torch.from_numpy(np.where(inside, -dist, dist).astype(np.float32))[:, None]
+            )
+        self.sdf = nn.ParameterList([nn.Parameter(v, requires_grad=False) for v in values])
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+        torch.save(values, tmp)
+        tmp.replace(cache)
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar")) / "prior"
+
+    def forward(self, xc: Tensor) -> Tensor:
+        """Prior logits at canonical points xc (…, 3) → (…)."""
+        shape = xc.shape[:-1]
+        sdf = self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3))
+        return (-PRIOR_SLOPE * sdf).reshape(shape)

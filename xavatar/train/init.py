@@ -1,0 +1,110 @@
+"""Initialisation by pre-training on the body model (seed §2.2), cached on disk.
+
+X-Avatar pre-trains geometry and skinning on posed SMPL-X meshes from AMASS.  We pre-train in
+canonical space instead — occupancy of the subject-shaped body in its star pose and the body
+model's skinning weights (a voxel field is set in closed form) — which needs no root finding and
+gives the same starting point: the avatar begins as the naked body with the body's skinning.
+Results are cached per body model, shape and model configuration, so the cost is paid once.
+"""
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+import trimesh
+
+from xavatar.body.base import BodyModel
+from xavatar.model.avatar import XAvatar
+from xavatar.model.skinning import VoxelSkinningField
+from xavatar.train.losses import BodyPriors, joint_skinning_loss
+
+log = logging.getLogger(__name__)
+INIT_VERSION = 1
+
+
+def template_weight_fn(body: BodyModel, k: int = 4):
+    """Skinning weights anywhere in canonical space: inverse-distance blend of the k nearest
+    canonical body vertices' weights."""
+    v = body.canonical_vertices.detach()
+    w = body.skinning_weights
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        out = []
+        for chunk in x.split(20000):
+            dist, idx = torch.cdist(chunk, v).topk(k, largest=False)
+            a = 1.0 / (dist + 1e-3)
+            out.append((w[idx] * a[..., None]).sum(1) / a.sum(-1, keepdim=True))
+        return torch.cat(out)
+
+    return fn
+
+
+def _cache_key(body: BodyModel, avatar: XAvatar, steps: int) -> str:
+    spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
+            "model": asdict(avatar.cfg), "steps": steps, "version": INIT_VERSION}  # fmt: skip
+    return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cache=None) -> dict:
+    """Pre-train ``avatar``'s geometry and skinning on the canonical body (or load the cache).
+
+    Returns {"cached": bool, "seconds": float, "accuracy": canonical occupancy accuracy}."""
+    from xavatar.body.anny_backend import cache_dir
+
+    folder = (cache or cache_dir()) / "init"
+    path = folder / f"{_cache_key(body, avatar, steps)}.pt"
+    if path.exists():
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        avatar.shape_net.load_state_dict(state["shape_net"])
+        avatar.deformer.load_state_dict(state["deformer"])
+        return {"cached": True, "seconds": 0.0, "accuracy": state["accuracy"]}
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    weight_fn = template_weight_fn(body)
+    field = avatar.deformer.skinning
+    if isinstance(field, VoxelSkinningField):
+        field.fit_to(weight_fn)
+    mesh = trimesh.Trimesh(
+        body.canonical_vertices.detach().numpy(), body.faces.numpy(), process=False
+    )
+    v = np.asarray(mesh.vertices)
+    lo, hi = avatar.bbox_min.numpy(), avatar.bbox_max.numpy()
+    priors = BodyPriors(body)
+    params = [p for p in avatar.shape_net.parameters()]
+    if not isinstance(field, VoxelSkinningField):
+        params += list(field.parameters())
+    opt = torch.optim.Adam(params, lr=1e-3)
+    cond = torch.zeros(1, body.condition_dim)
+    n = 4000
+    acc = 0.0
+    for step in range(steps):
+        sigma = rng.choice([0.01, 0.04], (n, 1))
+        near = v[rng.integers(0, len(v), n)] + rng.normal(0, 1, (n, 3)) * sigma
+        pts = np.concatenate([near, rng.uniform(lo, hi, (n // 8, 3))]).astype(np.float32)
+        gt = torch.from_numpy(mesh.ray.contains_points(pts).astype(np.float32))
+        x = torch.from_numpy(pts)
+        logits = avatar.canonical_occupancy(x[None], cond)[0]
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, gt)
+        if not isinstance(field, VoxelSkinningField):
+            xs = x[: n // 2]
+            loss = loss + 10 * torch.nn.functional.mse_loss(field(xs), weight_fn(xs))
+            loss = loss + 10 * joint_skinning_loss(avatar, priors)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        acc = 0.9 * acc + 0.1 * float(((logits > 0).float() == gt).float().mean()) if step else 0.5
+        if step % 100 == 0:
+            log.info(
+                "init %d/%d  loss %.4f  occupancy accuracy %.3f", step, steps, loss.item(), acc
+            )
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {"shape_net": avatar.shape_net.state_dict(), "deformer": avatar.deformer.state_dict(),
+             "accuracy": acc}  # fmt: skip
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+    return {"cached": False, "seconds": time.perf_counter() - start, "accuracy": acc}

@@ -1,0 +1,76 @@
+"""X-Avatar losses (seed §2.7, reference §4.4) and their prior samples on the body model."""
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from xavatar.body.base import BodyModel
+from xavatar.body.parts import PartLabel
+
+
+class BodyPriors:
+    """Canonical-space samples from the body model that the skinning/bone losses use."""
+
+    def __init__(self, body: BodyModel, points_per_bone: int = 5) -> None:
+        j = body.canonical_joints.detach()
+        parents = body.parents
+        # bones as parent → child segments longer than 5 mm (Anny has coincident heads)
+        pairs = [(p, c) for c, p in enumerate(parents) if p >= 0 and (j[c] - j[p]).norm() > 5e-3]
+        self.bone_parent = torch.tensor([p for p, _ in pairs])
+        self.bone_child = torch.tensor([c for _, c in pairs])
+        self.points_per_bone = points_per_bone
+        # joint targets: half own bone, half parent bone (X-Avatar's two one-hot targets)
+        n = body.num_bones
+        target = torch.zeros(n - 1, n)
+        for c in range(1, n):
+            target[c - 1, c] += 0.5
+            target[c - 1, parents[c]] += 0.5
+        self.joints = j[1:]
+        self.joint_targets = target
+        labels = body.part_labels
+        fh = (
+            (labels == PartLabel.FACE)
+            | (labels == PartLabel.LEFT_HAND)
+            | (labels == PartLabel.RIGHT_HAND)
+        )
+        fh |= labels == PartLabel.EYES_MOUTH
+        self.surface_points = body.canonical_vertices.detach()[fh]
+        self.surface_weights = body.skinning_weights[fh]
+        self._j = j
+
+    def bone_points(self, generator: torch.Generator | None = None) -> Tensor:
+        """(K·P, 3) points along every bone, jittered along the segment (clamped to it)."""
+        t = torch.linspace(0, 1, self.points_per_bone)
+        t = (
+            t + torch.randn(len(self.bone_parent), self.points_per_bone, generator=generator) * 0.1
+        ).clamp(0, 1)
+        a, b = self._j[self.bone_parent], self._j[self.bone_child]
+        return (a[:, None] + t[..., None] * (b - a)[:, None]).reshape(-1, 3)
+
+    def to(self, device) -> "BodyPriors":
+        for k in ("bone_parent", "bone_child", "joints", "joint_targets", "surface_points",
+                  "surface_weights", "_j"):  # fmt: skip
+            setattr(self, k, getattr(self, k).to(device))
+        return self
+
+
+def occupancy_loss(logits: Tensor, target: Tensor) -> Tensor:
+    return F.binary_cross_entropy_with_logits(logits, target)
+
+
+def bone_occupancy_loss(avatar, priors: BodyPriors, cond: Tensor) -> Tensor:
+    pts = priors.bone_points().to(cond.device)
+    logits = avatar.canonical_occupancy(pts[None].expand(cond.shape[0], -1, -1), cond)
+    return F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits))
+
+
+def joint_skinning_loss(avatar, priors: BodyPriors) -> Tensor:
+    return F.mse_loss(avatar.deformer.weights(priors.joints), priors.joint_targets)
+
+
+def surface_skinning_loss(avatar, priors: BodyPriors, count: int = 2000) -> Tensor:
+    idx = torch.randint(
+        0, len(priors.surface_points), (count,), device=priors.surface_points.device
+    )
+    w = avatar.deformer.weights(priors.surface_points[idx])
+    return F.mse_loss(w, priors.surface_weights[idx])
