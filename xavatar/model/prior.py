@@ -57,12 +57,12 @@ class BodySDFPrior(nn.Module):
         torch.save(values, tmp)
         tmp.replace(cache)
 
-
-def _cache_dir() -> Path:
-    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar")) / "prior"
-
     def forward(self, xc: Tensor) -> Tensor:
         """Prior logits at canonical points xc (…, 3) → (…)."""
         shape = xc.shape[:-1]
         sdf = self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3))
         return (-PRIOR_SLOPE * sdf).reshape(shape)
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar")) / "prior"
