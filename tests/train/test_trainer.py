@@ -92,3 +92,36 @@ def test_bad_arguments_are_one_line_errors(tiny_subject, tmp_path, capsys):
         assert main(["train", *args]) == 2
         err = capsys.readouterr().err.strip()
         assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, smplx_body):
+    """The X-Humans layout with SMPL-X registrations (the synthetic stand-in model)."""
+    import numpy as np
+
+    from xavatar.data.params import params_from_dicts
+    from xavatar.data.xhumans import SMPLX_KEYS, ScanMesh, write_params_pkl, write_scan_pkl
+
+    root = tmp_path / "00001"
+    np.save(tmp_path / "mean_shape.npy", np.zeros(10, np.float32))
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 3), ("test", 2)):
+        take = root / split / "Take1"
+        (take / "meshes_pkl").mkdir(parents=True)
+        (take / "SMPLX").mkdir()
+        for f in range(1, n + 1):
+            d = {k: (rng.normal(size=s) * 0.1).astype(np.float32) for k, s in SMPLX_KEYS.items()}
+            d["expression"][:] = 0
+            write_params_pkl(take / "SMPLX" / f"mesh-f{f:05d}_smplx.pkl", d)
+            v = smplx_body(params_from_dicts([d], smplx_body)).vertices[0].detach().numpy()
+            write_scan_pkl(take / "meshes_pkl" / f"mesh-f{f:05d}.pkl",
+                           ScanMesh(v, smplx_body.faces.numpy()))  # fmt: skip
+    np.save(root / "mean_shape_smplx.npy", np.zeros(10, np.float32))
+    (root / "gender.txt").write_text("neutral\n")
+    (tmp_path / "SMPLX_NEUTRAL.npz").write_bytes((smplx_dir / "SMPLX_NEUTRAL.npz").read_bytes())
+    s = train(root, tmp_path / "run", body="smplx", body_model_dir=tmp_path, preset="quick",
+              max_steps=2, overrides={**SMALL, "val_every": 100})  # fmt: skip
+    assert s["steps"] == 2 and np.isfinite(s["last_loss"])
+    avatar, body, spec, _ = load_run(tmp_path / "run")
+    assert body.name == "smplx" and spec.body_model_dir == str(tmp_path)
+    with pytest.raises(XAvatarError, match="needs --body-model-dir"):
+        train(root, tmp_path / "run2", body="smplx", max_steps=1)

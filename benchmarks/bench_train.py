@@ -1,0 +1,104 @@
+"""Training cost: part-aware vs all-bone ("full") initialisation, measured in the same run.
+
+    python benchmarks/bench_train.py [--steps 100] [--paper]
+
+Measures, on a synthetic subject: correspondence-search time and full training-step time with
+part-aware init (each point starts from its part's bone group) vs the all-bone set (every point
+starts from "full"), for the quick preset (and the paper preset with --paper, on fewer points);
+then a quick-preset training run: wall time, held-out occupancy accuracy per validation, peak
+memory.  The paper reports 1.29 vs 3.85 s/it (≈3×) on a GPU.  Writes benchmarks/results/train.json.
+"""
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xavatar.data.synth.config import SynthConfig
+from xavatar.data.synth.subject import synthesize_subject
+from xavatar.data.xhumans import Subject
+from xavatar.model.avatar import XAvatar
+from xavatar.model.config import get_preset
+from xavatar.train import losses as L
+from xavatar.train.data import load_frames, open_subject_body, sample_batch
+from xavatar.train.init import initialise
+from xavatar.train.trainer import TrainStep, train
+
+
+def step_times(preset_name: str, subject: Subject, points: int, repeats: int = 3) -> dict:
+    preset = get_preset(preset_name)
+    preset.train.points_per_frame = points
+    body = open_subject_body(subject, None, None)
+    avatar = XAvatar(preset.model, body)
+    initialise(avatar, body, min(preset.train.init_steps, 50))
+    frames = load_frames(subject, "train", body)[:2]
+    rng = np.random.default_rng(0)
+    c = preset.train
+    batch = sample_batch(frames, points, c.sigma, rng, True, c.normal_points, c.color_points)
+    cond = torch.stack([f.cond for f in frames])
+    tfs = torch.stack([f.tfs for f in frames])
+    step = TrainStep(avatar, L.BodyPriors(body), preset)
+    out = {}
+    part_labels = batch.labels
+    for mode, labels in (("part_aware", part_labels), ("all_bones", None)):
+        search, full = [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            avatar.query(batch.points, cond, tfs, labels)
+            search.append(time.perf_counter() - t)
+            batch.labels = labels
+            t = time.perf_counter()
+            terms = step(batch, cond, tfs, 10_000)
+            terms["total"].backward()
+            full.append(time.perf_counter() - t)
+        out[mode] = {"search_s": float(np.median(search)), "s_per_it": float(np.median(full))}
+    out["search_ratio"] = out["all_bones"]["search_s"] / out["part_aware"]["search_s"]
+    out["step_ratio"] = out["all_bones"]["s_per_it"] / out["part_aware"]["s_per_it"]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--paper", action="store_true", help="also time the paper preset")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "train.json")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    report = {"torch": torch.__version__, "threads": torch.get_num_threads()}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "subject"
+        synthesize_subject(root, SynthConfig(train_takes=3, test_takes=1, frames=12, test_frames=8))
+        subject = Subject.open(root)
+        report["quick"] = step_times("quick", subject, 1500)
+        q = report["quick"]
+        print(f"quick  search part-aware {q['part_aware']['search_s']:.2f} s · all bones "
+              f"{q['all_bones']['search_s']:.2f} s ({q['search_ratio']:.2f}x) · step "
+              f"{q['part_aware']['s_per_it']:.2f} vs {q['all_bones']['s_per_it']:.2f} s/it "
+              f"({q['step_ratio']:.2f}x)")  # fmt: skip
+        if args.paper:
+            report["paper"] = step_times("paper", subject, 1000, repeats=1)
+            p = report["paper"]
+            print(f"paper  (1000 pts/frame) step {p['part_aware']['s_per_it']:.2f} vs "
+                  f"{p['all_bones']['s_per_it']:.2f} s/it ({p['step_ratio']:.2f}x)")  # fmt: skip
+        start = time.perf_counter()
+        run = train(root, Path(tmp) / "run", preset="quick", max_steps=args.steps,
+                    overrides={"val_every": max(args.steps // 4, 1)})  # fmt: skip
+        wall = time.perf_counter() - start
+        val = (Path(tmp) / "run" / "val.csv").read_text().strip().splitlines()[1:]
+        accuracy = [tuple(map(float, r.split(","))) for r in val]
+        report["quick_run"] = {"steps": args.steps, "wall_s": wall, "s_per_it": run["s_per_it"],
+                               "val_accuracy": accuracy}  # fmt: skip
+    report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"quick run: {args.steps} steps in {wall:.0f} s ({run['s_per_it']:.2f} s/it); "
+          f"held-out accuracy {accuracy}; peak RSS {report['peak_rss_mb']:.0f} MB")  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
