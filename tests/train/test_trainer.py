@@ -46,6 +46,7 @@ def test_resume_continues_from_the_same_step(tiny_subject, tmp_path):
 
 
 def test_training_is_deterministic_with_a_seed(tiny_subject, tmp_path):
+    torch.manual_seed(123)  # the global RNG state before the call must not matter
     for name in ("a", "b"):
         train(tiny_subject, tmp_path / name, preset="quick", max_steps=2, seed=5,
               overrides={**SMALL, "val_every": 100})  # fmt: skip

@@ -189,6 +189,7 @@ def train(
         spec = RunSpec(str(data.resolve()), mode, body_model.name,
                        str(body_model_dir) if body_model_dir else None, p.to_dict(), method,
                        [float(x) for x in subject.shape], gender)  # fmt: skip
+    torch.manual_seed(seed)  # network initialisation is part of the seeded run
     avatar, body_model = build_avatar(spec)
     subject = Subject.open(spec.subject)
     preset_obj = Preset.from_dict(spec.preset)

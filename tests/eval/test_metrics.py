@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+import trimesh
+
+from xavatar.body.parts import PartLabel
+from xavatar.eval.metrics import bbox_iou, frame_metrics
+
+
+def _sphere(r, center=(0, 0, 0)):
+    s = trimesh.creation.icosphere(subdivisions=5, radius=r)
+    s.apply_translation(center)
+    return s
+
+
+def test_concentric_spheres_have_known_metrics():
+    pred, gt = _sphere(0.52), _sphere(0.50)
+    m = frame_metrics(pred, gt, None, None, samples=5000, iou_points=50_000)
+    assert m["all/cd"] == pytest.approx(20.0, abs=0.3)  # 2 cm apart everywhere
+    assert m["all/cd_max"] == pytest.approx(20.0, abs=0.5)
+    assert m["all/nc"] == pytest.approx(1.0, abs=1e-3)
+    assert m["all/iou_volume"] == pytest.approx((0.50 / 0.52) ** 3, abs=0.01)
+    assert m["all/iou_bbox"] == pytest.approx((1.00 / 1.04) ** 3, abs=1e-3)
+    assert "hands/cd" not in m  # no registration: no part metrics
+
+
+def test_shifted_cube_iou_and_part_restriction():
+    gt = trimesh.creation.box(extents=(1, 1, 1))
+    pred = gt.copy()
+    pred.apply_translation((0.1, 0, 0))
+    reg = np.random.default_rng(0).uniform(-0.5, 0.5, (2000, 3))
+    labels = np.full(len(reg), int(PartLabel.BODY))
+    labels[reg[:, 0] > 0.3] = PartLabel.LEFT_HAND
+    labels[reg[:, 0] < -0.3] = PartLabel.RIGHT_HAND
+    labels[(np.abs(reg[:, 0]) < 0.1) & (reg[:, 1] > 0.4)] = PartLabel.FACE
+    m = frame_metrics(pred, gt, reg, labels, samples=4000, iou_points=50_000)
+    assert m["all/iou_bbox"] == pytest.approx(0.9 / 1.1, abs=1e-6)
+    assert m["all/iou_volume"] == pytest.approx(0.9 / 1.1, abs=0.01)
+    assert 0.8 < m["all/nc"] < 0.97  # the 10 cm overhang meets the other cube edge-on
+    # the hands are the x-extremes: their samples include the ±x faces, 10 cm apart
+    assert m["hands/cd_max"] > 50 and m["hands/cd"] > m["face/cd"]
+    assert bbox_iou(np.zeros((0, 3)), np.ones((3, 3))) != bbox_iou(
+        np.zeros((0, 3)), np.ones((3, 3))
+    )
+
+
+def test_identical_meshes_are_perfect():
+    gt = _sphere(0.3)
+    m = frame_metrics(gt, gt.copy(), None, None, samples=3000, iou_points=20_000)
+    assert m["all/cd"] < 0.01 and m["all/nc"] > 0.999 and m["all/iou_volume"] > 0.999

@@ -1,0 +1,119 @@
+"""Reconstruction metrics of X-Avatar's evaluation (SPEC §8, reference §6).
+
+Per frame, for All / Hands / Face:
+
+* CD (mm): mean of the two directional means of point-to-**surface** distances, 10k area-weighted
+  samples per mesh; CD-MAX (mm): mean of the two directional maxima.
+* NC: mean |cos| between each sample's face normal and the normal of the closest face on the
+  other mesh, over both directions.
+* IoU: ``iou_volume`` — volumetric IoU of occupancy at points sampled uniformly in the union of
+  both bounding boxes (what the paper names IoU); ``iou_bbox`` — the official evaluator's
+  axis-aligned bounding-box IoU, reported under its own name.
+
+Parts: samples of both meshes are labelled by their nearest registration vertex; hand (face)
+metrics compare the hand (face) samples of one mesh against the **whole** other mesh, in both
+directions, like the official evaluator.  Hand IoU is the mean of left and right.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from xavatar.body.parts import PartLabel
+
+PARTS = ("all", "hands", "face")
+METRICS = ("cd", "cd_max", "nc", "iou_volume", "iou_bbox")
+
+
+@dataclass
+class Samples:
+    points: np.ndarray  # (N, 3)
+    normals: np.ndarray  # (N, 3)
+    labels: np.ndarray | None  # (N,) part labels
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points), np.asarray(mesh.face_normals[faces])
+
+
+def _directional(src: Samples, dst: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Point-to-surface distances (N,) and |cos| normal consistency (N,) of src vs mesh dst."""
+    closest, dist, tri = trimesh.proximity.closest_point(dst, src.points)
+    cos = np.abs(np.einsum("ij,ij->i", src.normals, dst.face_normals[tri]))
+    return np.asarray(dist), np.nan_to_num(cos, nan=1.0)
+
+
+def bbox_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Axis-aligned bounding-box IoU of two point sets (N, 3), (M, 3)."""
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    lo, hi = np.maximum(a.min(0), b.min(0)), np.minimum(a.max(0), b.max(0))
+    inter = np.prod(np.clip(hi - lo, 0, None))
+    vol = lambda p: np.prod(p.max(0) - p.min(0))  # noqa: E731
+    return float(inter / (vol(a) + vol(b) - inter))
+
+
+def volume_iou(pred: trimesh.Trimesh, gt: trimesh.Trimesh, region: np.ndarray | None, count: int,
+               rng) -> float:  # fmt: skip
+    """Volumetric IoU from ``count`` uniform points in the union bbox (of ``region`` points if
+    given, padded 2 cm)."""
+    if region is not None:
+        if len(region) == 0:
+            return float("nan")
+        lo, hi = region.min(0) - 0.02, region.max(0) + 0.02
+    else:
+        lo = np.minimum(pred.bounds[0], gt.bounds[0])
+        hi = np.maximum(pred.bounds[1], gt.bounds[1])
+    pts = rng.uniform(lo, hi, (count, 3))
+    a, b = pred.ray.contains_points(pts), gt.ray.contains_points(pts)
+    union = (a | b).sum()
+    return float((a & b).sum() / union) if union else float("nan")
+
+
+def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.ndarray | None,
+                  registration_labels: np.ndarray | None, samples: int = 10_000, seed: int = 0,
+                  iou_points: int = 100_000) -> dict[str, float]:  # fmt: skip
+    """All metrics of one predicted mesh against its ground-truth scan (metres in, mm out)."""
+    rng = np.random.default_rng(seed)
+    pp, pn = sample_surface(pred, samples, seed)
+    gp, gn = sample_surface(gt, samples, seed + 1)
+    labels_p = labels_g = None
+    if registration is not None:
+        tree = cKDTree(registration)
+        labels_p = registration_labels[tree.query(pp)[1]]
+        labels_g = registration_labels[tree.query(gp)[1]]
+    sp, sg = Samples(pp, pn, labels_p), Samples(gp, gn, labels_g)
+    d_pg, c_pg = _directional(sp, gt)
+    d_gp, c_gp = _directional(sg, pred)
+    out: dict[str, float] = {}
+
+    def fill(part, mp, mg, iou_v, iou_b):
+        if mp.sum() == 0 or mg.sum() == 0:
+            for m in METRICS:
+                out[f"{part}/{m}"] = float("nan")
+            return
+        out[f"{part}/cd"] = 1000 * (d_pg[mp].mean() + d_gp[mg].mean()) / 2
+        out[f"{part}/cd_max"] = 1000 * (d_pg[mp].max() + d_gp[mg].max()) / 2
+        out[f"{part}/nc"] = float((c_pg[mp].mean() + c_gp[mg].mean()) / 2)
+        out[f"{part}/iou_volume"] = iou_v
+        out[f"{part}/iou_bbox"] = iou_b
+
+    ones_p, ones_g = np.ones(len(pp), bool), np.ones(len(gp), bool)
+    fill("all", ones_p, ones_g, volume_iou(pred, gt, None, iou_points, rng),
+         bbox_iou(np.asarray(pred.vertices), np.asarray(gt.vertices)))  # fmt: skip
+    if labels_p is not None:
+        hands = (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND)
+        hp, hg = np.isin(labels_p, hands), np.isin(labels_g, hands)
+        iou_v = np.nanmean([volume_iou(pred, gt, registration[registration_labels == h],
+                                       iou_points // 4, rng) for h in hands])  # fmt: skip
+        iou_b = np.nanmean([bbox_iou(pp[labels_p == h], gp[labels_g == h]) for h in hands])
+        fill("hands", hp, hg, float(iou_v), float(iou_b))
+        face = (PartLabel.FACE, PartLabel.EYES_MOUTH)
+        fp, fg = np.isin(labels_p, face), np.isin(labels_g, face)
+        region = registration[np.isin(registration_labels, face)]
+        fill("face", fp, fg, volume_iou(pred, gt, region, iou_points // 4, rng),
+             bbox_iou(pp[fp], gp[fg]))  # fmt: skip
+    return out
