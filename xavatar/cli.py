@@ -169,7 +169,74 @@ def train(
     )
 
 
+def animate(
+    run: Path,
+    motion: Path,
+    out: Path,
+    resolution: int = 256,
+    mode: Literal["fast", "exact"] = "fast",
+    render: bool = False,
+    video: bool = False,
+    every: int = 1,
+    device: str = "cpu",
+    force: bool = False,
+) -> None:
+    """Drive a trained avatar with poses, gestures and expressions; write NNNN_def.ply per frame.
+
+    Args:
+        run: a training run folder (xavatar train --out).
+        motion: a take folder (SMPLX/*.pkl or ANNY/*.pkl), a folder of .pkl files, or an
+            AMASS/GRAB .npz file.
+        out: output folder for the meshes (and PNG / MP4).
+        resolution: marching-cubes resolution (multi-resolution from 32³).
+        mode: fast (forward-skin the canonical mesh) or exact (root finding on a posed grid).
+        render: also write a PNG render per frame.
+        video: also write animation.mp4.
+        every: use every n-th frame.
+        device: cpu or cuda.
+        force: overwrite meshes of an earlier run in OUT.
+    """
+    from xavatar.animate.animator import animate as run_animation
+
+    s = run_animation(run, motion, out, resolution=resolution, mode=mode, render=render,
+                      video=video, every=every, device=device, force=force)  # fmt: skip
+    log.info("animate: %d frames, %.2f s/frame (%s mode, resolution %d), written to %s",
+             s["frames"], s["seconds_per_frame"], mode, resolution, out)  # fmt: skip
+
+
+def evaluate(
+    pred: Path,
+    gt: Path,
+    split: str = "test",
+    json: Path | None = None,
+    body_model_dir: Path | None = None,
+    samples: int = 10_000,
+    force: bool = False,
+) -> None:
+    """CD (mm), CD-MAX, NC and IoU (volumetric and bounding-box) for All / Hands / Face.
+
+    Args:
+        pred: predicted meshes, PRED/<Take>/NNNN_def.ply (as xavatar animate writes them).
+        gt: the subject folder with the ground-truth scans.
+        split: train or test.
+        json: write means and per-frame values here (and per-frame arrays to the .npz beside).
+        body_model_dir: SMPL-X model folder (smplx subjects; for part labels).
+        samples: surface samples per mesh.
+        force: overwrite an existing --json file.
+    """
+    from xavatar.eval.evaluate import evaluate as run_evaluation
+
+    r = run_evaluation(pred, gt, split, json, body_model_dir, samples, force)
+    m = r["mean"]
+    for part in ("all", "hands", "face"):
+        log.info("%-5s CD %.2f mm  CD-MAX %.2f mm  NC %.3f  IoU(vol) %.3f  IoU(bbox) %.3f", part,
+                 m[f"{part}/cd"], m[f"{part}/cd_max"], m[f"{part}/nc"], m[f"{part}/iou_volume"],
+                 m[f"{part}/iou_bbox"])  # fmt: skip
+
+
 COMMANDS = {
+    "animate": animate,
+    "evaluate": evaluate,
     "body": body,
     "train": train,
     "demo": demo,

@@ -1,0 +1,107 @@
+"""``xavatar evaluate``: metrics of predicted meshes against a subject's ground-truth scans.
+
+Predictions: ``PRED/<Take>/NNNN_def.ply`` (one folder per take of the split, frames in order,
+as ``xavatar animate`` writes them) — or ``PRED/NNNN_def.ply`` when the split has one take.
+Part labels come from the nearest vertex of each frame's registration mesh (``ANNY/*.ply`` or
+``SMPLX/*.ply``) and the body model's per-vertex labels.
+"""
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
+
+from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.errors import DataError, XAvatarError
+from xavatar.eval.metrics import METRICS, PARTS, frame_metrics
+
+log = logging.getLogger(__name__)
+
+
+def _pred_files(pred: Path, takes) -> dict[str, list[Path]]:
+    out = {}
+    for take in takes:
+        folder = pred / take.name if (pred / take.name).is_dir() else pred
+        if folder == pred and len(takes) > 1:
+            raise DataError(
+                f"{pred}: expected one folder per take ({', '.join(t.name for t in takes)})"
+            )
+        files = sorted(folder.glob("*_def.ply"))
+        if len(files) != len(take.frames):
+            raise DataError(
+                f"{folder}: {len(files)} predicted meshes but take {take.name} has "
+                f"{len(take.frames)} ground-truth frames — the frame lists must match one to one"
+            )
+        out[take.name] = files
+    return out
+
+
+def evaluate(
+    pred: str | Path,
+    gt: str | Path,
+    split: str = "test",
+    json_path: str | Path | None = None,
+    body_model_dir: str | Path | None = None,
+    samples: int = 10_000,
+    force: bool = False,
+) -> dict:
+    """Per-frame and mean metrics; writes ``json_path`` (means + per frame) and, beside it,
+    ``<json>.npz`` with the per-frame arrays."""
+    from xavatar.train.data import open_subject_body
+
+    pred = Path(pred)
+    if not pred.is_dir():
+        raise XAvatarError(f"--pred {pred} is not a folder")
+    subject = Subject.open(gt)
+    takes = subject.all_takes(split)
+    files = _pred_files(pred, takes)
+    if json_path is not None:
+        json_path = Path(json_path)
+        for p in (json_path, json_path.with_suffix(".npz")):
+            if p.exists() and not force:
+                raise XAvatarError(f"{p} exists; pass --force to overwrite it")
+    body = open_subject_body(subject, None, Path(body_model_dir) if body_model_dir else None)
+    labels = body.part_labels.numpy()
+    rows = []
+    total = sum(len(t.frames) for t in takes)
+    bar = tqdm(total=total, desc="evaluate", unit="frame", disable=None)
+    for take in takes:
+        for frame, path in zip(take.frames, files[take.name], strict=True):
+            try:
+                pm = trimesh.load(path, process=False, force="mesh")
+            except Exception as exc:
+                raise DataError(f"{path} is not a readable mesh ({exc})") from exc
+            if len(pm.faces) == 0:
+                raise DataError(f"{path}: empty mesh")
+            scan = read_scan_pkl(take.mesh_file(frame))
+            gm = trimesh.Trimesh(scan.vertices, scan.faces)
+            reg_file = take.registration_ply(frame)
+            if reg_file.exists():
+                reg = np.asarray(trimesh.load(reg_file, process=False).vertices)
+            else:  # pose the body model from the registration parameters
+                from xavatar.data.params import read_take_params
+
+                p = read_take_params(take, body)[take.frames.index(frame)]
+                with torch.no_grad():
+                    reg = body(p).vertices[0].numpy()
+            if len(reg) != len(labels):
+                raise DataError(
+                    f"{reg_file}: {len(reg)} vertices, the body model has {len(labels)}"
+                )
+            m = frame_metrics(pm, gm, reg, labels, samples=samples, seed=frame)
+            rows.append({"take": take.name, "frame": frame, **m})
+            bar.update(1)
+    bar.close()
+    keys = [f"{p}/{m}" for p in PARTS for m in METRICS]
+    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+    result = {"split": split, "frames": len(rows), "mean": mean, "per_frame": rows}
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+        arrays = {k.replace("/", "_"): np.array([r[k] for r in rows]) for k in keys}
+        np.savez(json_path.with_suffix(".npz"), **arrays)
+    return result
