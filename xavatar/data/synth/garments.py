@@ -40,6 +40,18 @@ class GarmentMasks:
         return np.maximum(np.maximum(self.shirt, self.pants), np.maximum(self.hair, self.shoes))
 
 
+def _along_limb(v: np.ndarray, joints: dict, start: str, end: str) -> np.ndarray:
+    """Position (V,) in [0, 1] of each vertex along its side's limb from ``start`` to ``end``
+    (bone-name stems; .L on the +X side)."""
+    out = np.zeros(len(v), np.float32)
+    for side in ("L", "R"):
+        a, b = joints[f"{start}.{side}"], joints[f"{end}.{side}"]
+        s = np.clip(((v - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
+        on_side = (v[:, 0] > 0) == (side == "L")
+        out[on_side] = s[on_side]
+    return out
+
+
 def garment_masks(body: AnnyBody) -> GarmentMasks:
     w = body.skinning_weights.numpy()
     names = body.bone_names
@@ -59,23 +71,13 @@ def garment_masks(body: AnnyBody) -> GarmentMasks:
 
     j = {n: body.canonical_joints[i].numpy() for i, n in enumerate(names)}
     # sleeves end at mid-forearm; position along the arm from shoulder to wrist
-    sleeve = np.zeros(len(v), np.float32)
-    for side in ("L", "R"):
-        a, b = j[f"upperarm01.{side}"], j[f"wrist.{side}"]
-        s = np.clip(((v - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
-        on_side = (v[:, 0] > 0) == (side == "L")
-        sleeve[on_side] = s[on_side]
+    sleeve = _along_limb(v, j, "upperarm01", "wrist")
     arm_cut = _smoothstep((0.72 - sleeve) / 0.04)
     shirt = _smoothstep((torso + forearm * arm_cut - 0.3) / 0.4) * (1 - skin)
     neck_cut = _smoothstep((j["neck02"][1] - v[:, 1]) / 0.03)
     hem_y = j["root"][1] - 0.12  # shirt covers the hips down to ~12 cm below the pelvis joint
     shirt *= neck_cut * _smoothstep((v[:, 1] - hem_y) / 0.015)
-    leg = np.zeros(len(v), np.float32)
-    for side in ("L", "R"):
-        a, b = j[f"upperleg01.{side}"], j[f"foot.{side}"]
-        s = np.clip(((v - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
-        on_side = (v[:, 0] > 0) == (side == "L")
-        leg[on_side] = s[on_side]
+    leg = _along_limb(v, j, "upperleg01", "foot")
     pants = _smoothstep((legs + mass(("spine05",)) - 0.2) / 0.3)
     pants *= _smoothstep((0.93 - leg) / 0.03) * _smoothstep((j["spine04"][1] - v[:, 1]) / 0.03)
     pants = np.maximum(pants, (v[:, 1] < j["spine04"][1]) * (v[:, 1] > j["upperleg01.L"][1] - 0.05)
