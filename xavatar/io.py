@@ -1,5 +1,6 @@
 """Safe output handling: outputs go only where the user said, nothing is overwritten silently."""
 
+import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -26,3 +27,16 @@ def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = 
     except OSError as exc:
         raise XAvatarError(f"cannot create --out {out}: {exc.strerror or exc}") from exc
     return out
+
+
+def cache_dir() -> Path:
+    """Where xavatar caches derived model data: ``$XAVATAR_CACHE_DIR`` or ``~/.cache/xavatar``."""
+    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar"))
+
+
+def require_empty_dir(out: Path, force: bool, hint: str) -> None:
+    """Refuse an ``out`` that is a file, or a non-empty folder unless ``force``."""
+    if out.exists() and not out.is_dir():
+        raise XAvatarError(f"--out {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise XAvatarError(f"{out} is not empty; {hint}")

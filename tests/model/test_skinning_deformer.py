@@ -10,19 +10,7 @@ from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP, PositionalEncoding
 from xavatar.model.skinning import HierarchicalSoftmax, MLPSkinningField, VoxelSkinningField
-
-
-def template_weight_fn(body, k=4):
-    """Smooth weights anywhere: inverse-distance blend of the k nearest canonical vertices."""
-    v, w = body.canonical_vertices, body.skinning_weights
-
-    def fn(x):
-        d = torch.cdist(x, v)
-        dist, idx = d.topk(k, largest=False)
-        a = 1.0 / (dist + 1e-3)
-        return (w[idx] * a[..., None]).sum(1) / a.sum(-1, keepdim=True)
-
-    return fn
+from xavatar.train.init import template_weight_fn
 
 
 @pytest.fixture(scope="module")

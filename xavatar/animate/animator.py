@@ -20,7 +20,7 @@ import trimesh
 from tqdm import tqdm
 
 from xavatar.animate.meshing import extract_mesh, largest_component
-from xavatar.body.base import BodyModel, BodyParams  # noqa: F401
+from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_amass_npz, read_params_pkl
 from xavatar.data.xhumans import SMPLX_KEYS
 from xavatar.errors import XAvatarError

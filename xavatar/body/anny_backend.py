@@ -30,6 +30,7 @@ from xavatar.body import lbs
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.body.parts import ANNY_BONE_GROUPS, PartLabel
 from xavatar.errors import BodyModelError
+from xavatar.io import cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -44,10 +45,6 @@ CANONICAL_JAW_ANGLE = 0.2
 
 _CACHE_FORMAT = 1
 _HAND_PREFIXES = ("finger", "metacarpal")
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar"))
 
 
 def _jaw_rig():

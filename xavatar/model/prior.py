@@ -10,7 +10,6 @@ The ``paper`` preset keeps X-Avatar's plain MLP with geometric initialisation.
 
 import hashlib
 import os
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,6 +17,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
+from xavatar.io import cache_dir
 from xavatar.model.skinning import VoxelGrids
 
 #: Logit per metre of signed distance (1 cm outside → logit −3).
@@ -31,7 +31,7 @@ class BodySDFPrior(nn.Module):
         spec = np.ascontiguousarray(vertices, np.float32).tobytes()
         spec += repr([tuple(b[2]) for b in boxes]).encode()
         key = hashlib.sha1(spec).hexdigest()[:16]
-        cache = _cache_dir() / f"{key}.pt"
+        cache = cache_dir() / "prior" / f"{key}.pt"
         if cache.exists():
             try:
                 stored = torch.load(cache, weights_only=True)
@@ -62,7 +62,3 @@ class BodySDFPrior(nn.Module):
         shape = xc.shape[:-1]
         sdf = self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3))
         return (-PRIOR_SLOPE * sdf).reshape(shape)
-
-
-def _cache_dir() -> Path:
-    return Path(os.environ.get("XAVATAR_CACHE_DIR", Path.home() / ".cache" / "xavatar")) / "prior"

@@ -18,6 +18,7 @@ import torch
 import trimesh
 
 from xavatar.body.base import BodyModel
+from xavatar.io import cache_dir
 from xavatar.model.avatar import XAvatar
 from xavatar.model.skinning import VoxelSkinningField
 from xavatar.train.losses import BodyPriors, joint_skinning_loss
@@ -53,8 +54,6 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
     """Pre-train ``avatar``'s geometry and skinning on the canonical body (or load the cache).
 
     Returns {"cached": bool, "seconds": float, "accuracy": canonical occupancy accuracy}."""
-    from xavatar.body.anny_backend import cache_dir
-
     folder = (cache or cache_dir()) / "init"
     path = folder / f"{_cache_key(body, avatar, steps)}.pt"
     if path.exists():

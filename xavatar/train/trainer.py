@@ -29,6 +29,7 @@ from tqdm import tqdm
 from xavatar.body.base import BodyModel
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
+from xavatar.io import require_empty_dir
 from xavatar.model.avatar import XAvatar
 from xavatar.model.config import Preset, get_preset
 from xavatar.train import losses as L
@@ -122,16 +123,11 @@ def occupancy_accuracy(avatar: XAvatar, frames: list[Frame], points: int, rng, d
 
 
 def _prepare_run_dir(out: Path, resume: bool, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise XAvatarError(f"--out {out} exists and is not a folder")
     if resume:
         if not (out / "checkpoints" / "last.pt").exists():
             raise XAvatarError(f"--resume: {out} has no checkpoints/last.pt to resume from")
         return
-    if out.exists() and any(out.iterdir()) and not force:
-        raise XAvatarError(
-            f"{out} is not empty; pass --resume to continue it or --force to restart"
-        )
+    require_empty_dir(out, force, "pass --resume to continue it or --force to restart")
 
 
 def build_avatar(spec: RunSpec) -> tuple[XAvatar, BodyModel]:

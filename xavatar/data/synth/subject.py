@@ -35,6 +35,7 @@ from xavatar.data.xhumans import (
     write_scan_pkl,
 )
 from xavatar.errors import XAvatarError
+from xavatar.io import require_empty_dir
 
 log = logging.getLogger(__name__)
 
@@ -133,18 +134,11 @@ class ScanBuilder:
         return ScanMesh(scan_v, faces.astype(np.int64), scan_n.astype(np.float32), self.scan_uvs)
 
 
-def _subject_files(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise XAvatarError(f"--out {out} exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise XAvatarError(f"{out} is not empty; pass --force to write the subject into it anyway")
-
-
 def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -> dict:
     """Write a synthetic subject to ``out``; returns a summary (frames, seconds, bytes)."""
     _check(cfg)
     out = Path(out)
-    _subject_files(out, force)
+    require_empty_dir(out, force, "pass --force to write the subject into it anyway")
     start = time.perf_counter()
     torch.manual_seed(cfg.seed)
     body = AnnyBody(phenotype=torch.tensor(cfg.phenotype))
