@@ -10,7 +10,7 @@ LAYERS = {  # package → layer number; a module may import only from layers ≤
     "body": 1,
     "data": 2, "render": 2, "model": 2,
     "train": 3, "animate": 3, "eval": 3, "register": 3,
-    "cli": 4,
+    "cli": 4, "demo": 4,
 }  # fmt: skip
 
 

@@ -3,7 +3,6 @@
 Every user error ends as one line on stderr (``xavatar: error: ...``) and exit code 2.
 """
 
-import json
 import logging
 import sys
 from pathlib import Path
@@ -64,30 +63,26 @@ def demo(
     quick: bool = False,
     force: bool = False,
 ) -> None:
-    """The embedded-default main job (no downloads).
+    """The main job on the embedded default (no downloads, CPU is enough).
 
-    The full demo (synthetic subject → training → animation → evaluation → report) is built
-    by later issues; today it runs the parts that exist: it builds the open Anny body model
-    and exports its canonical mesh, labels and bone groups to OUT/body.
+    Synthesises a clothed, textured subject, fits SMPLX+D, trains X-Avatar and SNARF, animates
+    all three on the unseen test takes, evaluates them (CD / CD-MAX / NC / IoU for All, Hands,
+    Face) and writes OUT/report.md and OUT/report.html: the table in the layout of the paper's
+    Tab. 7, renders beside the ground truth, timings and the hardware.  About 60 min on a
+    2-core CPU; --quick about 15 min.
 
     Args:
-        out: output folder.
-        quick: smaller, faster settings (kept for the full demo).
-        force: overwrite files of an earlier run in OUT.
+        out: output folder (a folder of an earlier demo is refreshed; any other non-empty
+            folder needs --force, and then only the demo's own entries are replaced).
+        quick: a smaller subject and shorter training (≤ 15 min on 2 CPU cores).
+        force: write into a non-empty folder that holds no earlier demo.
     """
-    del quick  # the existing stage has one size
-    marker = out / "xavatar-demo.json"
-    # A folder that holds an earlier demo run is ours to refresh; anything else needs --force.
-    if out.exists() and any(out.iterdir()) and not marker.exists() and not force:
-        raise XAvatarError(
-            f"{out} is not empty and holds no earlier demo; pass --force or pick --out"
-        )
-    body(out=out / "body", model="anny", force=True)
-    marker.write_text(json.dumps({"stages": ["body"]}))
-    log.info(
-        "demo: body-model stage done. Training, animation and evaluation are not implemented "
-        "yet (issues #3-#5), so the demo stops here."
-    )
+    from xavatar.demo import demo_settings, run_demo
+
+    r = run_demo(out, demo_settings(quick), force=force)
+    for c in r["claims"]:
+        log.info("%s: %.2f vs %.2f mm — %s", c["claim"], c["x_avatar"], c["baseline"],
+                 "holds" if c["holds"] else "does NOT hold")  # fmt: skip
 
 
 def synth(
@@ -169,6 +164,52 @@ def train(
     )
 
 
+def baseline(
+    method: tyro.conf.Positional[Literal["smplx-d", "snarf"]],
+    data: Path,
+    out: Path,
+    body: Literal["anny", "smplx"] | None = None,
+    body_model_dir: Path | None = None,
+    preset: str = "quick",
+    max_steps: int | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+    force: bool = False,
+) -> None:
+    """Fit a baseline of the paper's comparison; the run folder works with animate/evaluate.
+
+    smplx-d: the body model plus one mean rest-space offset per vertex, fitted to the train
+    scans (seconds).  snarf: the training pipeline with all-bone initialisation, no part-aware
+    sampling, body-only conditioning and no hand/face skinning supervision (as long as train).
+
+    Args:
+        method: smplx-d or snarf.
+        data: subject folder (train/ and test/ takes).
+        out: run folder (must be empty unless --force).
+        body: body model; default: the one the subject is registered with.
+        body_model_dir: folder with SMPLX_<GENDER>.npz (smplx subjects).
+        preset: snarf only: quick or paper.
+        max_steps: snarf only: stop after this many steps.
+        device: snarf only: cpu or cuda.
+        seed: snarf only: random seed.
+        force: overwrite a non-empty OUT.
+    """
+    if method == "smplx-d":
+        from xavatar.train.displacements import train_displacements
+
+        s = train_displacements(data, out, body=body, body_model_dir=body_model_dir, force=force)
+        log.info("baseline smplx-d: fitted in %.1f s, mean offset %.1f mm, written to %s",
+                 s["seconds"], s["mean_offset_mm"], out)  # fmt: skip
+        return
+    from xavatar.train.trainer import train as run_training
+
+    s = run_training(data, out, body=body, body_model_dir=body_model_dir, preset=preset,
+                     max_steps=max_steps, device=device, seed=seed, force=force,
+                     method="snarf")  # fmt: skip
+    log.info("baseline snarf: %d steps, %.1f s, median %.2f s/it, written to %s",
+             s["steps"], s["seconds"], s["s_per_it"] or 0, out)  # fmt: skip
+
+
 def animate(
     run: Path,
     motion: Path,
@@ -184,7 +225,7 @@ def animate(
     """Drive a trained avatar with poses, gestures and expressions; write NNNN_def.ply per frame.
 
     Args:
-        run: a training run folder (xavatar train --out).
+        run: a run folder (xavatar train --out, or xavatar baseline ... --out).
         motion: a take folder (SMPLX/*.pkl or ANNY/*.pkl), a folder of .pkl files, or an
             AMASS/GRAB .npz file.
         out: output folder for the meshes (and PNG / MP4).
@@ -200,8 +241,13 @@ def animate(
 
     s = run_animation(run, motion, out, resolution=resolution, mode=mode, render=render,
                       video=video, every=every, device=device, force=force)  # fmt: skip
-    log.info("animate: %d frames, %.2f s/frame (%s mode, resolution %d), written to %s",
-             s["frames"], s["seconds_per_frame"], mode, resolution, out)  # fmt: skip
+    how = (
+        "smplx-d: posed body mesh"
+        if s["method"] == "smplx-d"
+        else (f"{mode} mode, resolution {resolution}")
+    )
+    log.info("animate: %d frames, %.2f s/frame (%s), written to %s", s["frames"],
+             s["seconds_per_frame"], how, out)  # fmt: skip
 
 
 def evaluate(
@@ -237,6 +283,7 @@ def evaluate(
 COMMANDS = {
     "animate": animate,
     "evaluate": evaluate,
+    "baseline": baseline,
     "body": body,
     "train": train,
     "demo": demo,

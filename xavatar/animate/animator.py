@@ -7,7 +7,8 @@ Per frame: marching cubes of the canonical occupancy conditioned on the frame's 
   with the full init set (much slower, the field itself rather than a skinned mesh);
 
 per-vertex colours from the texture field; ``NNNN_def.ply`` per frame, optional PNG renders
-and an MP4.  Meshes are in the motion's world frame (its translation applied).
+and an MP4.  Meshes are in the motion's world frame (its translation applied).  SMPLX+D runs
+(:mod:`xavatar.train.displacements`) are posed directly: the displaced body mesh per frame.
 """
 
 import logging
@@ -65,40 +66,22 @@ def front_camera(mesh_bounds: np.ndarray, width: int = 512, height: int = 768):
     return Camera(k, look_at(eye, center), width, height)
 
 
-def animate(
-    run: str | Path,
-    motion: str | Path,
-    out: str | Path,
-    resolution: int = 256,
-    mode: str = "fast",
-    render: bool = False,
-    video: bool = False,
-    every: int = 1,
-    device: str = "cpu",
-    force: bool = False,
-) -> dict:
-    """Animate; returns {"frames", "seconds_per_frame", "files"}."""
-    if mode not in ("fast", "exact"):
-        raise XAvatarError(f"unknown --mode {mode!r}; use fast or exact")
-    if resolution < 16:
-        raise XAvatarError("--resolution must be ≥ 16")
-    avatar, body, spec, _ = load_run(run, device)
-    names, params = load_motion(motion, body)
-    picks = list(range(0, params.batch_size, max(every, 1)))
-    out = prepare_output_dir(out, [f"{i:04d}_def.ply" for i in range(len(picks))], force=force)
+def _neural_frames(avatar, body, spec, params, resolution: int, mode: str):
+    """Per-frame mesh function of a trained X-Avatar / SNARF run: i → (vertices, faces, rgb)."""
+    from xavatar.train.trainer import method_condition
+
     dev = avatar.bbox_min.device
     with torch.no_grad():
         posed = body(params)
-        cond_all = body.condition(params)
-    times, frames_png = [], []
-    for k, i in enumerate(tqdm(picks, desc="animate", unit="frame", disable=None)):
-        t0 = time.perf_counter()
+        cond_all = method_condition(spec.method, body, body.condition(params))
+
+    def frame(i: int):
         cond = cond_all[i : i + 1].to(dev)
         tfs = posed.bone_transforms[i : i + 1].to(dev)
         if mode == "fast":
 
-            def canonical(x, c=cond):
-                return avatar.canonical_occupancy(x[None].to(dev), c)[0]
+            def canonical(x):
+                return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
 
             lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
             v, f, _ = extract_mesh(canonical, lo, hi, resolution)
@@ -110,8 +93,8 @@ def animate(
             body_v = posed.vertices[i].numpy()
             lo, hi = body_v.min(0) - 0.15, body_v.max(0) + 0.15
 
-            def deformed(x, c=cond, t=tfs):
-                return avatar.query(x[None].to(dev), c, t)["logits"][0]
+            def deformed(x):
+                return avatar.query(x[None].to(dev), cond, tfs)["logits"][0]
 
             v, f, _ = extract_mesh(deformed, lo, hi, resolution)
             v, f = largest_component(v, f)
@@ -125,7 +108,62 @@ def animate(
                 _, c = avatar.normals_and_color(xc[:, s : s + 50_000], cond, tfs)
                 rgb.append(c[0].detach().cpu().numpy())
             colors = (np.clip(np.concatenate(rgb), 0, 1) * 255).astype(np.uint8)
-        mesh = trimesh.Trimesh(xd, f, vertex_colors=colors, process=False)
+        return xd, f, colors
+
+    return frame
+
+
+def _displaced_frames(model, params):
+    """Per-frame mesh function of an SMPLX+D run (the body mesh, displaced)."""
+    faces = model.faces.numpy()
+    colors = (np.clip(model.colors.numpy(), 0, 1) * 255).astype(np.uint8)
+
+    def frame(i: int):
+        with torch.no_grad():
+            v = model(params[i : i + 1])[0].numpy()
+        return v, faces, colors
+
+    return frame
+
+
+def animate(
+    run: str | Path,
+    motion: str | Path,
+    out: str | Path,
+    resolution: int = 256,
+    mode: str = "fast",
+    render: bool = False,
+    video: bool = False,
+    every: int = 1,
+    device: str = "cpu",
+    force: bool = False,
+) -> dict:
+    """Animate any run (X-Avatar, SNARF or SMPLX+D); returns {"frames", "seconds_per_frame",
+    "names", ...}.  ``resolution`` and ``mode`` do not apply to SMPLX+D (a fixed mesh)."""
+    from xavatar.train.trainer import read_run_spec
+
+    if mode not in ("fast", "exact"):
+        raise XAvatarError(f"unknown --mode {mode!r}; use fast or exact")
+    if resolution < 16:
+        raise XAvatarError("--resolution must be ≥ 16")
+    spec = read_run_spec(run)
+    if spec.method == "smplx-d":
+        from xavatar.train.displacements import load_displaced
+
+        model = load_displaced(run, spec)
+        names, params = load_motion(motion, model.body)
+        frame_mesh = _displaced_frames(model, params)
+    else:
+        avatar, body, spec, _ = load_run(run, device)
+        names, params = load_motion(motion, body)
+        frame_mesh = _neural_frames(avatar, body, spec, params, resolution, mode)
+    picks = list(range(0, params.batch_size, max(every, 1)))
+    out = prepare_output_dir(out, [f"{i:04d}_def.ply" for i in range(len(picks))], force=force)
+    times, frames_png = [], []
+    for k, i in enumerate(tqdm(picks, desc="animate", unit="frame", disable=None)):
+        t0 = time.perf_counter()
+        v, f, colors = frame_mesh(i)
+        mesh = trimesh.Trimesh(v, f, vertex_colors=colors, process=False)
         mesh.export(out / f"{k:04d}_def.ply")
         times.append(time.perf_counter() - t0)
         if render or video:
@@ -149,4 +187,4 @@ def animate(
             ) from exc
     return {"frames": len(picks), "seconds_per_frame": float(np.mean(times)) if times else 0.0,
             "names": [names[i] for i in picks], "mode": mode, "resolution": resolution,
-            "spec": spec}  # fmt: skip
+            "method": spec.method, "spec": spec}  # fmt: skip

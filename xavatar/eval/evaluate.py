@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError, XAvatarError
-from xavatar.eval.metrics import METRICS, PARTS, frame_metrics
+from xavatar.eval.metrics import METRICS, PARTS, nanmean, frame_metrics
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ def evaluate(
             bar.update(1)
     bar.close()
     keys = [f"{p}/{m}" for p in PARTS for m in METRICS]
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+    mean = {k: nanmean([r[k] for r in rows]) for k in keys}
     result = {"split": split, "frames": len(rows), "mean": mean, "per_frame": rows}
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)

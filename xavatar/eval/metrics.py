@@ -73,6 +73,13 @@ def volume_iou(pred: trimesh.Trimesh, gt: trimesh.Trimesh, region: np.ndarray | 
     return float((a & b).sum() / union) if union else float("nan")
 
 
+def nanmean(values) -> float:
+    """Mean over the finite values; NaN (no warning) when there are none."""
+    values = np.asarray(values, float)
+    values = values[~np.isnan(values)]
+    return float(values.mean()) if len(values) else float("nan")
+
+
 def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.ndarray | None,
                   registration_labels: np.ndarray | None, samples: int = 10_000, seed: int = 0,
                   iou_points: int = 100_000) -> dict[str, float]:  # fmt: skip
@@ -107,9 +114,9 @@ def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.n
     if labels_p is not None:
         hands = (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND)
         hp, hg = np.isin(labels_p, hands), np.isin(labels_g, hands)
-        iou_v = np.nanmean([volume_iou(pred, gt, registration[registration_labels == h],
+        iou_v = nanmean([volume_iou(pred, gt, registration[registration_labels == h],
                                        iou_points // 4, rng) for h in hands])  # fmt: skip
-        iou_b = np.nanmean([bbox_iou(pp[labels_p == h], gp[labels_g == h]) for h in hands])
+        iou_b = nanmean([bbox_iou(pp[labels_p == h], gp[labels_g == h]) for h in hands])
         fill("hands", hp, hg, float(iou_v), float(iou_b))
         face = (PartLabel.FACE, PartLabel.EYES_MOUTH)
         fp, fg = np.isin(labels_p, face), np.isin(labels_g, face)

@@ -130,15 +130,30 @@ def _prepare_run_dir(out: Path, resume: bool, force: bool) -> None:
     require_empty_dir(out, force, "pass --resume to continue it or --force to restart")
 
 
-def build_avatar(spec: RunSpec) -> tuple[XAvatar, BodyModel]:
-    """The avatar (untrained) and body model described by a run spec — no subject needed."""
+def build_body(spec: RunSpec) -> BodyModel:
+    """The body model (with the subject's shape) a run was trained with — no subject needed."""
     from xavatar.body import create_body_model
 
     body_dir = Path(spec.body_model_dir) if spec.body_model_dir else None
     kwargs = {"gender": spec.gender} if spec.body == "smplx" else {}
     shape = torch.tensor(spec.shape) if spec.shape is not None else None
-    body = create_body_model(spec.body, body_dir, shape=shape, **kwargs)
+    return create_body_model(spec.body, body_dir, shape=shape, **kwargs)
+
+
+def build_avatar(spec: RunSpec) -> tuple[XAvatar, BodyModel]:
+    """The avatar (untrained) and body model described by a run spec — no subject needed."""
+    body = build_body(spec)
     return XAvatar(Preset.from_dict(spec.preset).model, body), body
+
+
+def method_condition(method: str, body: BodyModel, cond: Tensor) -> Tensor:
+    """The fields' condition (..., C) as a method sees it: SNARF is body-pose only (the
+    expression part is zeroed), X-Avatar sees body pose and expression."""
+    if method != "snarf":
+        return cond
+    cond = cond.clone()
+    cond[..., 3 * body.n_body :] = 0
+    return cond
 
 
 def train(
@@ -156,7 +171,13 @@ def train(
     method: str = "xavatar",
     overrides: dict | None = None,
 ) -> dict:
-    """Train an avatar; returns a summary (steps, seconds, s/it, validation accuracy)."""
+    """Train an avatar; returns a summary (steps, seconds, s/it, validation accuracy).
+
+    ``method``: "xavatar", or "snarf" — the SNARF baseline through the same pipeline: all-bone
+    initialisation, no part-aware sampling, body-only conditioning, no surface skinning loss.
+    """
+    if method not in ("xavatar", "snarf"):
+        raise XAvatarError(f"unknown method {method!r}; use xavatar or snarf")
     if mode != "scan":
         raise XAvatarError(
             "--mode rgbd is not implemented yet (training from RGB-D is a later issue)"
@@ -203,11 +224,8 @@ def train(
     val_frames = (
         load_frames(subject, "test", body_model, every=4) if "test" in subject.takes else []
     )
-    if method == "snarf":
-        # body-only conditioning: the expression part of the condition is zeroed
-        for f in frames + val_frames:
-            f.cond = f.cond.clone()
-            f.cond[3 * body_model.n_body :] = 0
+    for f in frames + val_frames:
+        f.cond = method_condition(spec.method, body_model, f.cond)
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "checkpoints").mkdir(exist_ok=True)
@@ -329,18 +347,31 @@ def _save(out: Path, avatar: XAvatar, opt, step: int) -> None:
     tmp.replace(out / "checkpoints" / "last.pt")
 
 
-def load_run(run: str | Path, device: str = "cpu") -> tuple[XAvatar, BodyModel, RunSpec, int]:
-    """Rebuild a trained avatar from its run folder alone."""
-    run = Path(run)
-    cfg_path = run / "config.json"
-    if not cfg_path.exists() or not (run / "checkpoints" / "last.pt").exists():
-        raise XAvatarError(
-            f"{run} is not a training run (needs config.json and checkpoints/last.pt)"
-        )
-    meta = json.loads(cfg_path.read_text())
+def read_run_spec(run: str | Path) -> RunSpec:
+    """The RunSpec of a run folder (any method), with a clear error for anything else."""
+    cfg_path = Path(run) / "config.json"
+    if not cfg_path.exists():
+        raise XAvatarError(f"{run} is not a training run (no config.json)")
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise XAvatarError(f"{cfg_path} is not readable JSON ({exc})") from exc
     if meta.get("format") != RUN_FORMAT:
         raise XAvatarError(f"{cfg_path}: unknown run format {meta.get('format')!r}")
-    spec = RunSpec(**meta["run"])
+    try:
+        return RunSpec(**meta["run"])
+    except (KeyError, TypeError) as exc:
+        raise XAvatarError(f"{cfg_path}: not a valid run description ({exc})") from exc
+
+
+def load_run(run: str | Path, device: str = "cpu") -> tuple[XAvatar, BodyModel, RunSpec, int]:
+    """Rebuild a trained (X-Avatar or SNARF) avatar from its run folder alone."""
+    run = Path(run)
+    spec = read_run_spec(run)
+    if spec.method not in ("xavatar", "snarf"):
+        raise XAvatarError(f"{run} is a {spec.method} run, not a neural avatar")
+    if not (run / "checkpoints" / "last.pt").exists():
+        raise XAvatarError(f"{run} is not a training run (no checkpoints/last.pt)")
     avatar, body = build_avatar(spec)
     ckpt = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
     avatar.load_state_dict(ckpt["model"])

@@ -1,0 +1,67 @@
+"""The demo end to end at a tiny size: every stage runs, the report has every table cell."""
+
+import json
+import re
+
+import pytest
+
+from xavatar.cli import main
+from xavatar.data.synth.config import SynthConfig
+from xavatar.demo import MARKER, DemoSettings, run_demo
+from xavatar.eval.metrics import PARTS
+
+
+@pytest.mark.slow
+def test_tiny_demo_end_to_end(tmp_path, anny_body):
+    out = tmp_path / "demo"
+    settings = DemoSettings(
+        SynthConfig(train_takes=1, test_takes=1, frames=3, test_frames=2, atlas_size=128),
+        steps=4, resolution=96, samples=2000, renders=2,
+        overrides={"points_per_frame": 400, "val_points": 300, "normal_points": 20,
+                   "color_points": 60},
+    )  # fmt: skip
+    r = run_demo(out, settings)
+    text = (out / "report.md").read_text()
+    html = (out / "report.html").read_text()
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines()
+            if line.startswith("| ") and "---" not in line}  # fmt: skip
+    header = rows.pop("Method")
+    assert header.count("|") - 1 == 13  # method + 4 metrics × 3 parts
+    for method in ("SMPLX+D", "SNARF", "X-Avatar"):
+        cells = [c.strip().strip("*") for c in rows[method].split("|")[2:-1]]
+        assert len(cells) == 12
+        assert all(re.fullmatch(r"\d+\.\d+", c) for c in cells), (method, cells)
+        for part in PARTS:  # the table shows the evaluated means
+            assert f"{r['means'][method][f'{part}/cd']:.2f}" in rows[method]
+        assert f"<td>{method}</td>" in html
+    # the three methods were really different runs and every stage left its files
+    spec = json.loads((out / "runs" / "snarf" / "config.json").read_text())["run"]
+    assert spec["method"] == "snarf" and spec["preset"]["train"]["part_aware"] is False
+    assert spec["preset"]["train"]["lambda_surface"] == 0
+    for method in ("smplx-d", "snarf", "xavatar"):
+        assert len(list((out / "pred" / method / "Take1").glob("*_def.ply"))) == 2
+        assert (out / "metrics" / f"{method}.json").exists()
+    assert len(r["renders"]) == 2 and all((out / p).stat().st_size > 1000 for p in r["renders"])
+    assert "s/it" in text and "cores" in text and r["timings"]["X-Avatar"]["train_steps"] == 4
+    assert {c["claim"] for c in r["claims"]} == {"X-Avatar beats SNARF on Hands CD",
+                                                  "X-Avatar beats SMPLX+D on All CD"}  # fmt: skip
+    # a second run into the same folder refreshes it (the marker says it is ours)
+    assert (out / MARKER).exists()
+
+
+def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
+    (tmp_path / "mine.txt").write_text("keep me")
+    assert main(["demo", "--out", str(tmp_path), "--quick"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (tmp_path / "mine.txt").read_text() == "keep me"
+
+
+def test_baseline_cli(tiny_subject, tmp_path, capsys):
+    run = tmp_path / "d"
+    assert main(["baseline", "smplx-d", "--data", str(tiny_subject), "--out", str(run)]) == 0
+    assert (run / "displacements.npz").exists()
+    assert main(["baseline", "smplx-d", "--data", str(tiny_subject), "--out", str(run)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert main(["baseline", "snarf", "--data", str(tmp_path / "nope"), "--out",
+                 str(tmp_path / "s")]) == 2  # fmt: skip
+    assert "xavatar: error:" in capsys.readouterr().err

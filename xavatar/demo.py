@@ -1,0 +1,251 @@
+"""``xavatar demo``: the whole product on the embedded default, no downloads.
+
+synthesise a subject → fit SMPLX+D → train X-Avatar → train SNARF → animate every method on the
+unseen test takes → evaluate → render frames side by side with the ground truth → report.
+
+Output folder::
+
+    OUT/subject/                  the synthetic subject (X-Humans layout)
+    OUT/runs/{xavatar,snarf,smplx-d}/
+    OUT/pred/<method>/<Take>/NNNN_def.ply
+    OUT/metrics/<method>.json     (+ .npz per-frame arrays)
+    OUT/renders/*.png             GT | SMPLX+D | SNARF | X-Avatar
+    OUT/report.md, report.html, results.json
+    OUT/xavatar-demo.json         marker: this folder holds a demo (re-running refreshes it)
+"""
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from xavatar.data.synth.config import SynthConfig
+from xavatar.errors import XAvatarError
+
+log = logging.getLogger(__name__)
+MARKER = "xavatar-demo.json"
+OWNED = (
+    "subject",
+    "runs",
+    "pred",
+    "metrics",
+    "renders",
+    "report.md",
+    "report.html",
+    "results.json",
+)
+#: Display name → run folder name / method id.
+METHODS = {"SMPLX+D": "smplx-d", "SNARF": "snarf", "X-Avatar": "xavatar"}
+
+
+@dataclass
+class DemoSettings:
+    """Sizes of one demo run."""
+
+    synth: SynthConfig = field(default_factory=SynthConfig)
+    preset: str = "quick"
+    steps: int = 600
+    """Training steps of X-Avatar and of SNARF (the same for both)."""
+    resolution: int = 256
+    """Marching-cubes resolution of the animated meshes."""
+    samples: int = 10_000
+    """Surface samples per mesh in the metrics."""
+    renders: int = 2
+    """Test frames rendered side by side with the ground truth."""
+    overrides: dict = field(default_factory=dict)
+    """Preset settings changed for both neural methods (e.g. {"points_per_frame": 500})."""
+
+
+DEMO_PRESETS = {
+    # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 16 test frames), short training
+    "quick": DemoSettings(SynthConfig(frames=16, test_frames=8), steps=150, resolution=128),
+    # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
+    "default": DemoSettings(SynthConfig(), steps=500, resolution=192),
+}
+
+
+def _prepare(out: Path, force: bool) -> None:
+    marker = out / MARKER
+    if out.exists() and not out.is_dir():
+        raise XAvatarError(f"--out {out} is a file")
+    if out.exists() and any(out.iterdir()) and not marker.exists() and not force:
+        raise XAvatarError(
+            f"{out} is not empty and holds no earlier demo; pass --force or pick --out"
+        )
+    if marker.exists() or force:  # an earlier demo: only our own entries are removed
+        for name in OWNED:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _render_row(gt_take, frame: int, pred_files: dict[str, Path], path: Path) -> None:
+    """GT scan and each method's mesh of one frame, same camera, side by side with captions."""
+    import imageio.v3 as iio
+    import trimesh
+    from PIL import Image, ImageDraw
+
+    from xavatar.animate.animator import front_camera
+    from xavatar.data.xhumans import colored_scan
+    from xavatar.render.raycast import render_mesh
+
+    gt = colored_scan(gt_take, frame)
+    cam = front_camera(gt.bounds, width=256, height=384)
+    tiles = [("ground truth", gt)]
+    tiles += [
+        (name, trimesh.load(p, process=False, force="mesh")) for name, p in pred_files.items()
+    ]
+    images = []
+    for name, mesh in tiles:
+        img = Image.fromarray(
+            render_mesh(mesh, cam, shading="lambert", background=(255, 255, 255)).color
+        )
+        ImageDraw.Draw(img).text((8, 8), name, fill=(0, 0, 0))
+        images.append(np.asarray(img))
+    iio.imwrite(path, np.concatenate(images, axis=1))
+
+
+def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool = False) -> dict:
+    """Run every stage; returns the results dict also written to ``results.json``."""
+    from xavatar.animate.animator import animate
+    from xavatar.data.synth.subject import synthesize_subject
+    from xavatar.data.xhumans import Subject
+    from xavatar.eval.evaluate import evaluate
+    from xavatar.eval.report import claims, hardware, write_report
+    from xavatar.train.displacements import train_displacements
+    from xavatar.train.trainer import train
+
+    settings = settings or DEMO_PRESETS["default"]
+    out = Path(out)
+    _prepare(out, force)
+    (out / MARKER).write_text(json.dumps({"settings": _settings_dict(settings)}, indent=1))
+    t_start = time.perf_counter()
+    stages = 8
+    stage = iter(range(1, stages + 1))
+
+    def announce(text: str) -> None:
+        log.info(
+            "demo [%d/%d] %s (%.0f s so far)",
+            next(stage),
+            stages,
+            text,
+            time.perf_counter() - t_start,
+        )
+
+    subject_dir = out / "subject"
+    announce("synthesising the subject")
+    synth = synthesize_subject(subject_dir, settings.synth)
+    subject = Subject.open(subject_dir)
+    test_takes = subject.all_takes("test")
+    n_test = sum(len(t.frames) for t in test_takes)
+
+    timings: dict[str, dict] = {name: {} for name in METHODS}
+    runs = out / "runs"
+    announce("fitting SMPLX+D (body model + mean per-vertex offset)")
+    s = train_displacements(subject_dir, runs / "smplx-d")
+    timings["SMPLX+D"].update(train_seconds=s["seconds"])
+    for name in ("X-Avatar", "SNARF"):
+        announce(f"training {name} ({settings.steps} steps, preset {settings.preset})")
+        s = train(
+            subject_dir,
+            runs / METHODS[name],
+            preset=settings.preset,
+            max_steps=settings.steps,
+            method=METHODS[name],
+            overrides=dict(settings.overrides),
+        )
+        timings[name].update(
+            train_steps=s["steps"],
+            train_s_per_it=s["s_per_it"],
+            train_seconds=s["seconds"],
+            val_accuracy=s["val_accuracy"],
+        )
+
+    announce(f"animating the {n_test} unseen test frames with every method")
+    preds = out / "pred"
+    for name, method in METHODS.items():
+        per_frame = []
+        for take in test_takes:
+            a = animate(
+                runs / method, take.path, preds / method / take.name, resolution=settings.resolution
+            )
+            per_frame.append(a["seconds_per_frame"])
+        timings[name]["animate_s_per_frame"] = float(np.mean(per_frame))
+        if method != "smplx-d":
+            timings[name]["resolution"] = settings.resolution
+
+    announce("evaluating against the ground-truth scans")
+    means = {}
+    for name, method in METHODS.items():
+        r = evaluate(
+            preds / method,
+            subject_dir,
+            "test",
+            out / "metrics" / f"{method}.json",
+            samples=settings.samples,
+        )
+        means[name] = r["mean"]
+
+    announce("rendering test frames beside the ground truth")
+    renders = []
+    (out / "renders").mkdir(exist_ok=True)
+    picks = [(t, t.frames[0]) for t in test_takes][: settings.renders]
+    if len(picks) < settings.renders and test_takes:  # one take: spread over its frames
+        t = test_takes[0]
+        idx = np.linspace(0, len(t.frames) - 1, settings.renders).round().astype(int)
+        picks = [(t, t.frames[i]) for i in sorted(set(idx.tolist()))]
+    for take, frame in picks:
+        k = take.frames.index(frame)
+        files = {
+            name: preds / method / take.name / f"{k:04d}_def.ply"
+            for name, method in METHODS.items()
+        }
+        rel = f"renders/{take.name}_{frame:05d}.png"
+        _render_row(take, frame, files, out / rel)
+        renders.append(rel)
+
+    announce("writing the report")
+    results = {
+        "title": "xavatar demo: X-Avatar vs SNARF vs SMPLX+D on a synthetic subject",
+        "subject": str(subject_dir),
+        "frames": n_test,
+        "settings": _settings_text(settings, synth),
+        "means": means,
+        "timings": timings,
+        "renders": renders,
+        "render_columns": ["ground truth", *METHODS],
+        "hardware": hardware(),
+        "total_seconds": time.perf_counter() - t_start,
+    }
+    md, page = write_report(out, results)
+    results["claims"] = claims(means)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    log.info("demo done in %.0f s: %s and %s", results["total_seconds"], md, page)
+    return results
+
+
+def _settings_dict(settings: DemoSettings) -> dict:
+    return asdict(settings)
+
+
+def _settings_text(settings: DemoSettings, synth: dict) -> str:
+    c = settings.synth
+    frames = f"{c.train_takes}×{c.frames} train / {c.test_takes}×{c.test_frames} test frames"
+    extra = f", overrides {settings.overrides}" if settings.overrides else ""
+    return (
+        f"{frames}; preset {settings.preset}, {settings.steps} steps for X-Avatar and SNARF"
+        f"{extra}; marching cubes {settings.resolution}³; {settings.samples} samples per mesh; "
+        f"subject synthesised in {synth['seconds']:.1f} s"
+    )
+
+
+def demo_settings(quick: bool) -> DemoSettings:
+    p = DEMO_PRESETS["quick" if quick else "default"]
+    return replace(p, synth=replace(p.synth), overrides=dict(p.overrides))
