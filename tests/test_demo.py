@@ -23,8 +23,8 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
     r = run_demo(out, settings)
     text = (out / "report.md").read_text()
     html = (out / "report.html").read_text()
-    rows = {line.split("|")[1].strip(): line for line in text.splitlines()
-            if line.startswith("| ") and "---" not in line}  # fmt: skip
+    table = text.split("(layout of X-Avatar Tab. 7)")[1].strip().split("\n\n")[0]
+    rows = {line.split("|")[1].strip(): line for line in table.splitlines() if "---" not in line}
     header = rows.pop("Method")
     assert header.count("|") - 1 == 13  # method + 4 metrics × 3 parts
     for method in ("SMPLX+D", "SNARF", "X-Avatar"):

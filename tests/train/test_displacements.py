@@ -17,7 +17,10 @@ def test_minimal_subject_needs_no_offsets(minimal_subject):
     body = open_subject_body(subject, None, None)
     offsets, colors, count = fit_displacements(subject, body)
     assert (count == len(subject.all_takes("train")[0].frames)).all()
-    assert np.linalg.norm(offsets, axis=1).max() < 2e-4  # the scan is the body surface
+    norm = np.linalg.norm(offsets, axis=1)
+    # the scan is the body surface, minus the tongue (226 vertices inside the closed mouth,
+    # whose closest scan point is the mouth cavity a few millimetres away)
+    assert (norm > 2e-4).sum() <= 226 and norm.max() < 0.01
     assert colors.min() >= 0 and colors.max() <= 1 and colors.std() > 0.05  # baked texture
 
 
