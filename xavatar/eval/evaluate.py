@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError, XAvatarError
-from xavatar.eval.metrics import METRICS, PARTS, nanmean, frame_metrics
+from xavatar.eval.metrics import METRICS, PARTS, frame_metrics, nanmean
 
 log = logging.getLogger(__name__)
 
