@@ -61,10 +61,15 @@ class DemoSettings:
 
 
 DEMO_PRESETS = {
+    # The subject wears a skirt (a loose garment that bridges the legs, as in X-Humans): without
+    # one every synthetic garment is an offset of the body surface, which SMPLX+D reproduces
+    # by construction and which would say nothing about the methods.
     # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 16 test frames), short training
-    "quick": DemoSettings(SynthConfig(frames=16, test_frames=8), steps=150, resolution=128),
+    "quick": DemoSettings(
+        SynthConfig(frames=16, test_frames=8, skirt=True), steps=150, resolution=128
+    ),
     # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
-    "default": DemoSettings(SynthConfig(), steps=500, resolution=192),
+    "default": DemoSettings(SynthConfig(skirt=True), steps=500, resolution=192),
 }
 
 

@@ -137,3 +137,78 @@ def test_synth_refuses_non_empty_folder_and_bad_options(tmp_path):
         synthesize_subject(tmp_path / "x", SynthConfig(train_takes=9))
     with pytest.raises(XAvatarError, match="phenotype"):
         synthesize_subject(tmp_path / "y", SynthConfig(phenotype=(2, 0, 0, 0, 0, 0)))
+
+
+SKIRT_CFG = dict(train_takes=1, test_takes=1, frames=2, test_frames=2, atlas_size=128, seed=5)
+
+
+@pytest.fixture(scope="module")
+def skirt_subjects(tmp_path_factory, anny_body):
+    """A tiny skirt subject (with RGB-D), a second run of it, and the same subject without."""
+    root = tmp_path_factory.mktemp("skirt")
+    cfg = SynthConfig(**SKIRT_CFG, skirt=True, rgbd=True, image_scale=0.2)
+    synthesize_subject(root / "skirt", cfg)
+    synthesize_subject(root / "again", cfg)
+    synthesize_subject(root / "plain", SynthConfig(**SKIRT_CFG))
+    return root / "skirt", root / "again", root / "plain"
+
+
+def _all_frames(subject):
+    s = Subject.open(subject)
+    return [(t, f) for t in s.takes["train"] + s.takes["test"] for f in t.frames]
+
+
+def test_skirt_scans_are_watertight_unions(skirt_subjects):
+    skirt, _, plain = skirt_subjects
+    assert not (skirt / "scan_to_body.npy").exists() and (plain / "scan_to_body.npy").exists()
+    assert json.loads((skirt / "synth.json").read_text())["config"]["skirt"] is True
+    for take, f in _all_frames(skirt):
+        scan = read_scan_pkl(take.mesh_file(f))
+        assert len(scan.vertices) == len(scan.uvs) == len(scan.normals)
+        assert scan.faces.max() < len(scan.vertices)
+        assert np.isfinite(scan.normals).all() and np.allclose(
+            np.linalg.norm(scan.normals, axis=1), 1, atol=1e-3
+        )
+        merged = trimesh.Trimesh(scan.vertices, scan.faces)  # merges UV-seam duplicates
+        assert merged.is_watertight and merged.volume > 0
+        on_skirt = (scan.uvs[scan.faces][..., 1] > 0.9).all(1)  # the skirt's atlas strip
+        assert on_skirt.sum() > 500
+    plain_scan = read_scan_pkl(plain / "train/Take1/meshes_pkl/mesh-f00001.pkl")
+    skirt_scan = read_scan_pkl(skirt / "train/Take1/meshes_pkl/mesh-f00001.pkl")
+    assert len(skirt_scan.vertices) != len(plain_scan.vertices)  # not the body topology
+    atlas = read_atlas_pkl(skirt / "train/Take1/meshes_pkl/atlas-f00001.pkl")
+    plain_atlas = read_atlas_pkl(plain / "train/Take1/meshes_pkl/atlas-f00001.pkl")
+    strip = atlas[: int(0.1 * len(atlas)), : int(0.9 * len(atlas))].reshape(-1, 3).astype(int)
+    assert (strip[:, 0] > 2 * strip[:, 1]).all()  # dark red skirt fabric
+    assert (atlas[13:] == plain_atlas[13:]).all()  # the body's texels are unchanged
+
+
+def test_skirt_bridges_the_legs(skirt_subjects, anny_body):
+    skirt, _, plain = skirt_subjects
+    names = anny_body.bone_names
+    hip = [names.index(f"upperleg01.{s}") for s in "LR"]
+    knee = [names.index(f"lowerleg01.{s}") for s in "LR"]
+    for take in Subject.open(skirt).takes["train"]:
+        joints = anny_body(read_take_params(take, anny_body)).joints.detach().numpy()
+        mid = 0.5 * (joints[:, hip] + joints[:, knee]).mean(1)  # between the mid-thighs
+        for i, f in enumerate(take.frames):
+            rel = take.mesh_file(f).relative_to(skirt)
+            with_skirt, without = (read_scan_pkl(s / rel) for s in (skirt, plain))
+            inside = [trimesh.Trimesh(m.vertices, m.faces).contains(mid[i][None])[0]
+                      for m in (with_skirt, without)]  # fmt: skip
+            assert inside == [True, False], (take.name, f)
+
+
+def test_skirt_is_deterministic_and_renders(skirt_subjects):
+    skirt, again, _ = skirt_subjects
+    for take, f in _all_frames(skirt):
+        rel = take.mesh_file(f).relative_to(skirt)
+        assert (skirt / rel).read_bytes() == (again / rel).read_bytes(), rel
+    take = Subject.open(skirt).takes["train"][0]
+    points, colors, _ = rgbd_point_cloud(take, 1)
+    scan = read_scan_pkl(take.mesh_file(1))
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, points)
+    assert len(points) > 500 and np.percentile(dist, 95) <= 2e-3
+    c = colors.astype(int)
+    assert ((c[:, 0] > 2 * c[:, 1]) & (c[:, 0] > 40)).sum() > 100  # the skirt is in view

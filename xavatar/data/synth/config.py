@@ -31,3 +31,6 @@ class SynthConfig:
     """Gaussian scan noise along the normal, standard deviation in mm."""
     holes: int = 0
     """Number of 4 cm holes punched into each scan (then scans are no longer watertight)."""
+    skirt: bool = False
+    """Add a loose skirt (a solid joined to the scan by a boolean union) that bridges the legs,
+    so scans are no longer body vertices plus offsets; then no scan_to_body.npy is written."""

@@ -5,7 +5,9 @@ shoes and a hair volume (``garments.py``) with a painted UV texture (``texture.p
 train and test takes whose body motions, hand gestures and facial expressions are disjoint
 (``motions.py``).  Per frame it writes the watertight scan (``meshes_pkl``), the texture atlas,
 the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and cameras.
-``minimal=True`` gives a minimally-clothed subject (the body surface itself, like GRAB).
+``minimal=True`` gives a minimally-clothed subject (the body surface itself, like GRAB);
+``skirt=True`` adds a loose skirt joined by a boolean union (``skirt.py``), so the scans are no
+longer body vertices plus offsets (and no ``scan_to_body.npy`` is written).
 """
 
 import json
@@ -24,6 +26,14 @@ from xavatar.data.params import params_to_dicts
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.garments import clothing_displacement, garment_masks
 from xavatar.data.synth.motions import TEST_PROGRAM, TRAIN_PROGRAM, Rig, poses_to_params, take_poses
+from xavatar.data.synth.skirt import (
+    SkirtRig,
+    is_closed,
+    paint_skirt,
+    separate_coincident,
+    skirt_mesh,
+    union_with_skirt,
+)
 from xavatar.data.synth.texture import paint_atlas, subject_texcoords
 from xavatar.data.xhumans import (
     SUBJECT_FORMAT,
@@ -103,11 +113,21 @@ class ScanBuilder:
             "shoulder.L": "upperarm01.L", "shoulder.R": "upperarm01.R",
         }  # fmt: skip
         self._angle_idx = {k: names.index(b) for k, b in self._angle_bones.items()}
+        if cfg.skirt:
+            self.skirt_rig = SkirtRig(body)
+            paint_skirt(self.atlas, cfg.seed)
         hem = self.masks.shirt * np.clip((joints["spine03"][1] - cano[:, 1]) / 0.25, 0, 1)
         self.hem = hem.astype(np.float32)
 
-    def scan(self, vertices: np.ndarray, local_rotations: np.ndarray, rng) -> ScanMesh:
-        """vertices (V, 3) posed body, local_rotations (J, 3) → the scan of that frame."""
+    def scan(
+        self,
+        vertices: np.ndarray,
+        local_rotations: np.ndarray,
+        rng,
+        joints: np.ndarray | None = None,
+    ) -> ScanMesh:
+        """vertices (V, 3) posed body, local_rotations (J, 3), joints (J, 3) posed joints (needed
+        with ``skirt``) → the scan of that frame."""
         mesh = trimesh.Trimesh(vertices, self.faces, process=False)
         normals = np.asarray(mesh.vertex_normals, np.float32)
         v = vertices.astype(np.float32).copy()
@@ -121,17 +141,34 @@ class ScanBuilder:
             v[:, 1] += 0.03 * min(raise_, 1.2) * self.hem  # the shirt rides up with the arms
         if self.cfg.noise_mm > 0:
             v += normals * rng.normal(0, self.cfg.noise_mm / 1000, (len(v), 1)).astype(np.float32)
-        faces = self.scan_faces
+        if self.cfg.skirt:
+            if joints is None:
+                raise ValueError("ScanBuilder.scan: skirt subjects need the posed joints")
+            for attempt in range(4):  # safety net: vary the skirt if the union is not closed
+                skirt = skirt_mesh(v, joints, self.skirt_rig, attempt)
+                scan_v, faces, uvs, weld = union_with_skirt(
+                    v[self.scan_to_body], self.scan_faces, self.scan_uvs, self.scan_to_body, skirt
+                )
+                scan_v = separate_coincident(scan_v, faces, weld)
+                if is_closed(scan_v, faces, weld):
+                    break
+            else:
+                log.warning("skirt union: the scan is not watertight")
+        else:
+            scan_v, faces, uvs, weld = v[self.scan_to_body], self.scan_faces, self.scan_uvs, None
+        full_faces = faces
         if self.cfg.holes:
-            sv = v[self.scan_to_body]
-            centers = sv[rng.choice(len(sv), self.cfg.holes, replace=False)]
+            centers = scan_v[rng.choice(len(scan_v), self.cfg.holes, replace=False)]
             inside = np.zeros(len(faces), bool)
             for c in centers:
-                inside |= (np.linalg.norm(sv[faces] - c, axis=-1) < 0.04).all(1)
+                inside |= (np.linalg.norm(scan_v[faces] - c, axis=-1) < 0.04).all(1)
             faces = faces[~inside]
-        scan_v = v[self.scan_to_body]
-        scan_n = trimesh.Trimesh(v, self.faces, process=False).vertex_normals[self.scan_to_body]
-        return ScanMesh(scan_v, faces.astype(np.int64), scan_n.astype(np.float32), self.scan_uvs)
+        if weld is None:
+            scan_n = trimesh.Trimesh(v, self.faces, process=False).vertex_normals[self.scan_to_body]
+        else:  # normals of the welded mesh (smooth across UV seams), before any holes
+            welded = trimesh.Trimesh(scan_v, weld[full_faces], process=False)
+            scan_n = welded.vertex_normals[weld]
+        return ScanMesh(scan_v, faces.astype(np.int64), scan_n.astype(np.float32), uvs)
 
 
 def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -> dict:
@@ -156,7 +193,8 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
         "rig": "anny-jaw-105", "params_dir": "ANNY", "frame": "xavatar (metres, Y up, +Z forward)",
     }  # fmt: skip
     (out / "body_model.json").write_text(json.dumps(meta, indent=1))
-    np.save(out / "scan_to_body.npy", builder.scan_to_body.astype(np.int64))
+    if not cfg.skirt:  # skirt scans are unions: their topology changes from frame to frame
+        np.save(out / "scan_to_body.npy", builder.scan_to_body.astype(np.int64))
     programs = {"train": TRAIN_PROGRAM[: cfg.train_takes], "test": TEST_PROGRAM[: cfg.test_takes]}
     total = sum(len(p) for p in programs.values())
     takes_meta = []
@@ -173,13 +211,14 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
             )
             params = poses_to_params(body, poses)
             with torch.no_grad():
-                posed = body(params).vertices.numpy()
+                output = body(params)
+            posed, posed_joints = output.vertices.numpy(), output.joints.numpy()
             frames = list(range(1, n_frames + 1))
             cams = None
             if cfg.rgbd:
                 cams = _render_setup(take_dir, posed[0], cfg, len(frames))
             for i, (frame, fields) in enumerate(zip(frames, params_to_dicts(params), strict=True)):
-                scan = builder.scan(posed[i], poses[i].rotations, rng)
+                scan = builder.scan(posed[i], poses[i].rotations, rng, posed_joints[i])
                 write_scan_pkl(take_dir / "meshes_pkl" / f"mesh-f{frame:05d}.pkl", scan)
                 write_atlas_pkl(take_dir / "meshes_pkl" / f"atlas-f{frame:05d}.pkl", builder.atlas)
                 write_params_pkl(take_dir / "ANNY" / f"mesh-f{frame:05d}_anny.pkl", fields)
