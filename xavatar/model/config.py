@@ -48,6 +48,8 @@ class TrainConfig:
     points_per_frame: int = 6000
     uniform_fraction: float = 200 / 5700
     """Share of uniform points in the bounding box (X-Avatar: 200 of 5700)."""
+    uniform_pad: float = 0.1
+    """Padding (m) of the scan's bounding box that the uniform points fill."""
     sigma: float = 0.01
     """Std of the Gaussian offsets of near-surface samples (m)."""
     lr: float = 1e-3

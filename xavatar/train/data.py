@@ -99,9 +99,15 @@ class PointBatch:
     normal_count: int
 
 
-def _counts(total: int) -> dict[str, int]:
-    scale = total / sum(PART_SHARES.values())
-    return {k: max(1, int(round(v * scale))) for k, v in PART_SHARES.items()}
+def _counts(total: int, uniform_fraction: float | None = None) -> dict[str, int]:
+    """Points per category; ``uniform_fraction`` overrides the official uniform share and the
+    surface categories keep their relative shares."""
+    shares = dict(PART_SHARES)
+    if uniform_fraction is not None:
+        rest = sum(v for k, v in shares.items() if k != "uniform")
+        shares["uniform"] = rest * uniform_fraction / max(1e-9, 1 - uniform_fraction)
+    scale = total / sum(shares.values())
+    return {k: max(1, int(round(v * scale))) for k, v in shares.items()}
 
 
 def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -109,11 +115,13 @@ def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
 
 def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, part_aware: bool,
-                 n_normal: int, n_color: int):  # fmt: skip
-    """Points, occupancy and labels for one frame (numpy)."""
+                 n_normal: int, n_color: int, uniform_fraction: float | None = None,
+                 uniform_pad: float = 0.1):  # fmt: skip
+    """Points, occupancy and labels for one frame (numpy).  Uniform points fill the scan's
+    bounding box padded by ``uniform_pad`` (m)."""
     sv, sl = np.asarray(frame.scan.vertices), frame.scan_labels
-    c = _counts(n)
-    lo, hi = frame_bbox(frame)
+    c = _counts(n, uniform_fraction)
+    lo, hi = frame_bbox(frame, uniform_pad)
     chunks, occ, labs = [], [], []
     uniform = rng.uniform(lo, hi, (c["uniform"], 3))
     if part_aware:
@@ -157,8 +165,10 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
 
 
 def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: bool, n_normal: int,
-                 n_color: int) -> PointBatch:  # fmt: skip
-    parts = [sample_frame(f, n, sigma, rng, part_aware, n_normal, n_color) for f in frames]
+                 n_color: int, uniform_fraction: float | None = None,
+                 uniform_pad: float = 0.1) -> PointBatch:  # fmt: skip
+    parts = [sample_frame(f, n, sigma, rng, part_aware, n_normal, n_color, uniform_fraction,
+                          uniform_pad) for f in frames]  # fmt: skip
     labels = parts[0][2]
     t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
     return PointBatch(t(0), t(1), None if labels is None else torch.from_numpy(labels), t(3), t(4),

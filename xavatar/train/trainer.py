@@ -286,7 +286,8 @@ def train(
         )
         fs = [frames[i] for i in pick]
         batch = sample_batch(fs, cfg.points_per_frame, cfg.sigma, rng, cfg.part_aware,
-                             cfg.normal_points, cfg.color_points)  # fmt: skip
+                             cfg.normal_points, cfg.color_points, cfg.uniform_fraction,
+                             cfg.uniform_pad)  # fmt: skip
         batch = _to(batch, dev)
         cond = torch.stack([f.cond for f in fs]).to(dev)
         tfs = torch.stack([f.tfs for f in fs]).to(dev)
