@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
 from xavatar.body.export import PART_COLORS
@@ -88,12 +89,23 @@ def test_out_below_a_file_is_a_clear_error(tmp_path, capsys):
     assert "not a folder" in capsys.readouterr().err
 
 
-def test_demo_reruns_into_its_own_folder(tmp_path, anny_body, capsys):
+def test_demo_refreshes_only_its_own_folder(tmp_path):
+    """An earlier demo folder (marker present) is refreshed: the demo's entries go, anything
+    else the user put there stays; a foreign non-empty folder is refused."""
+    from xavatar.demo import MARKER, _prepare
+    from xavatar.errors import XAvatarError
+
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out)]) == 0
-    assert main(["demo", "--out", str(out)]) == 0  # refreshes its own earlier run
+    (out / "runs" / "xavatar").mkdir(parents=True)
+    (out / "report.md").write_text("old")
+    (out / MARKER).write_text("{}")
+    (out / "my-notes.txt").write_text("keep")
+    _prepare(out, force=False)
+    assert not (out / "runs").exists() and not (out / "report.md").exists()
+    assert (out / "my-notes.txt").read_text() == "keep"
     other = tmp_path / "theirs"
     other.mkdir()
     (other / "notes.txt").write_text("keep")
-    assert main(["demo", "--out", str(other)]) == 2
+    with pytest.raises(XAvatarError, match="not empty"):
+        _prepare(other, force=False)
     assert (other / "notes.txt").read_text() == "keep"

@@ -66,10 +66,15 @@ DEMO_PRESETS = {
     # by construction and which would say nothing about the methods.
     # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 16 test frames), short training
     "quick": DemoSettings(
-        SynthConfig(frames=16, test_frames=8, skirt=True), steps=150, resolution=128
+        SynthConfig(frames=16, test_frames=8, skirt=True),
+        steps=150,
+        resolution=128,
+        overrides={"points_per_frame": 1000, "rgb_start": 75},
     ),
     # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
-    "default": DemoSettings(SynthConfig(skirt=True), steps=500, resolution=192),
+    "default": DemoSettings(
+        SynthConfig(skirt=True), steps=400, resolution=192, overrides={"rgb_start": 150}
+    ),
 }
 
 

@@ -156,3 +156,29 @@ def test_geometric_init_is_a_sphere_and_pe_sizes():
     assert inside.item() > 0 > outside.item()
     # the condition does not change the initial shape (its layer-0 columns start at zero)
     assert torch.allclose(net(torch.zeros(1, 3), cond * 10), inside, atol=1e-5)
+
+
+def test_support_distance_empties_canonical_space_far_from_the_body(anny_body):
+    """However large the learned residual, canonical points beyond the support are empty;
+    near the body the residual still decides."""
+    from xavatar.model.avatar import XAvatar
+    from xavatar.model.config import get_preset
+
+    cfg = get_preset("quick").model
+    cfg.support_distance = 0.1
+    avatar = XAvatar(cfg, anny_body)
+    with torch.no_grad():
+        avatar.shape_net.layers[-1].bias.fill_(1000.0)  # "occupied everywhere"
+    cano = anny_body.canonical_vertices
+    normals = torch.zeros_like(cano)  # outward: away from the body's centre line
+    normals[:, 0] = torch.sign(cano[:, 0]) + (cano[:, 0] == 0).float()
+    hand = cano[anny_body.part_labels == PartLabel.LEFT_HAND].mean(0)
+    out = torch.tensor([torch.sign(hand[0]).item() * 0.2, 0.0, 0.0])
+    far = torch.stack([hand + out, cano.mean(0) + torch.tensor([0.0, 0.0, 0.3])])
+    near = cano[:5] + 0.03 * normals[:5]
+    cond = torch.zeros(1, anny_body.condition_dim)
+    with torch.no_grad():
+        assert (avatar.canonical_occupancy(far[None], cond) < 0).all()
+        assert (avatar.canonical_occupancy(near[None], cond) > 0).all()
+        avatar.support = None
+        assert (avatar.canonical_occupancy(far[None], cond) > 0).all()

@@ -32,6 +32,9 @@ class ModelConfig:
     """Resolution of each hand / head grid of the voxel skinning field."""
     geometry_prior: str = "none"
     """"none" (X-Avatar: plain MLP, geometric init) or "body" (MLP residual on the body's SDF)."""
+    support_distance: float | None = None
+    """With the body prior: canonical points farther than this (m) from the body are empty
+    (at most prior.TRUNCATION).  None: no limit."""
     prior_body_res: tuple[int, int, int] = (48, 96, 64)
     prior_part_res: tuple[int, int, int] = (40, 40, 40)
     broyden_steps: int = 50
@@ -112,6 +115,7 @@ PRESETS: dict[str, Preset] = {
             color_skip=None,
             skinning="voxel",
             geometry_prior="body",
+            support_distance=0.2,
             broyden_steps=30,
             chunk=60_000,
         ),  # fmt: skip
@@ -119,6 +123,8 @@ PRESETS: dict[str, Preset] = {
             steps=400,
             frames_per_batch=2,
             points_per_frame=1500,
+            uniform_fraction=0.25,
+            uniform_pad=0.4,
             rgb_start=150,
             normal_points=100,
             color_points=300,

@@ -22,6 +22,8 @@ from xavatar.model.skinning import VoxelGrids
 
 #: Logit per metre of signed distance (1 cm outside → logit −3).
 PRIOR_SLOPE = 300.0
+#: Distances are stored up to this far from the body (m); farther points read as this far.
+TRUNCATION = 0.25
 
 
 class BodySDFPrior(nn.Module):
@@ -29,7 +31,7 @@ class BodySDFPrior(nn.Module):
         super().__init__()
         self.grids = VoxelGrids(boxes)
         spec = np.ascontiguousarray(vertices, np.float32).tobytes()
-        spec += repr([tuple(b[2]) for b in boxes]).encode()
+        spec += repr([tuple(b[2]) for b in boxes]).encode() + f"trunc{TRUNCATION}".encode()
         key = hashlib.sha1(spec).hexdigest()[:16]
         cache = cache_dir() / "prior" / f"{key}.pt"
         if cache.exists():
@@ -45,8 +47,8 @@ class BodySDFPrior(nn.Module):
         values = []
         for k in range(len(boxes)):
             pts = self.grids.centers(k).cpu().numpy()
-            dist, _ = tree.query(pts, distance_upper_bound=0.1)
-            dist = np.minimum(dist, 0.1)  # truncated: far points are simply "outside"
+            dist, _ = tree.query(pts, distance_upper_bound=TRUNCATION)
+            dist = np.minimum(dist, TRUNCATION)  # truncated: far points are simply "outside"
             inside = mesh.ray.contains_points(pts)
             values.append(
                 torch.from_numpy(np.where(inside, -dist, dist).astype(np.float32))[:, None]
@@ -57,8 +59,21 @@ class BodySDFPrior(nn.Module):
         torch.save(values, tmp)
         tmp.replace(cache)
 
+    def distance(self, xc: Tensor) -> Tensor:
+        """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…)."""
+        shape = xc.shape[:-1]
+        return self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3)).reshape(shape)
+
     def forward(self, xc: Tensor) -> Tensor:
         """Prior logits at canonical points xc (…, 3) → (…)."""
-        shape = xc.shape[:-1]
-        sdf = self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3))
-        return (-PRIOR_SLOPE * sdf).reshape(shape)
+        return -PRIOR_SLOPE * self.distance(xc)
+
+    def combine(self, logit: Tensor, xc: Tensor, support: float | None) -> Tensor:
+        """Residual logits (…) at xc (…, 3) → prior + residual, and with ``support`` (m) capped
+        to empty beyond that distance from the body: canonical space far from the body is never
+        occupied (no "ghost" geometry that no training correspondence ever reaches)."""
+        d = self.distance(xc)
+        out = logit - PRIOR_SLOPE * d
+        if support is not None:
+            out = torch.minimum(out, PRIOR_SLOPE * (support - d))
+        return out
