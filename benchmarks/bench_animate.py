@@ -1,6 +1,7 @@
 """Animation cost per frame: fast mode (marching cubes in canonical space, forward skinning)
 vs exact mode (the faithful reference: extraction on a posed grid with root finding for every
-query), on a quick-preset run.  Writes benchmarks/results/animate.json.
+query), on a quick-preset run (one of every --every motion frames).
+Writes benchmarks/results/animate.json.
 
     python benchmarks/bench_animate.py [--run RUN --motion TAKE]
 
@@ -31,6 +32,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", type=Path)
     ap.add_argument("--motion", type=Path)
+    ap.add_argument("--every", type=int, default=2, help="animate every n-th motion frame")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "animate.json")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -41,18 +43,21 @@ def main() -> None:
         def timed(mode: str, res: int) -> float:
             start = time.perf_counter()
             s = animate(run, motion, tmp / f"{mode}{res}", resolution=res, mode=mode,
-                        every=1, force=True)  # fmt: skip
+                        every=args.every, force=True)  # fmt: skip
             per = s["seconds_per_frame"]
             print(f"{mode:5s} {res:3d}³: {per:6.2f} s/frame ({time.perf_counter() - start:.0f} s)")
             return per
 
         for res in (128, 256):
             report[f"fast_{res}_s_per_frame"] = timed("fast", res)
-        report["exact_128_s_per_frame"] = timed("exact", 128)
-        report["ratio_exact_vs_fast_128"] = (
-            report["exact_128_s_per_frame"] / report["fast_128_s_per_frame"]
+        # the exact path (root finding for every grid query) is the faithful reference; it is
+        # measured at 64³ because at 128³ it takes minutes per frame on a CPU
+        report["fast_64_s_per_frame"] = timed("fast", 64)
+        report["exact_64_s_per_frame"] = timed("exact", 64)
+        report["ratio_exact_vs_fast_64"] = (
+            report["exact_64_s_per_frame"] / report["fast_64_s_per_frame"]
         )
-        print(f"fast vs exact (reference) at 128³: {report['ratio_exact_vs_fast_128']:.1f}x")
+        print(f"fast vs exact (reference) at 64³: {report['ratio_exact_vs_fast_64']:.1f}x")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
 

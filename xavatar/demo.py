@@ -64,10 +64,10 @@ DEMO_PRESETS = {
     # The subject wears a skirt (a loose garment that bridges the legs, as in X-Humans): without
     # one every synthetic garment is an offset of the body surface, which SMPLX+D reproduces
     # by construction and which would say nothing about the methods.
-    # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 16 test frames), short training
+    # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 12 test frames), short training
     "quick": DemoSettings(
-        SynthConfig(frames=16, test_frames=8, skirt=True),
-        steps=150,
+        SynthConfig(frames=16, test_frames=6, skirt=True),
+        steps=135,
         resolution=128,
         overrides={"points_per_frame": 1000, "rgb_start": 75},
     ),
@@ -169,7 +169,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
             preset=settings.preset,
             max_steps=settings.steps,
             method=METHODS[name],
-            overrides=dict(settings.overrides),
+            overrides={"val_every": settings.steps, **settings.overrides},
         )
         timings[name].update(
             train_steps=s["steps"],
