@@ -124,5 +124,22 @@ def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, 
     assert s["steps"] == 2 and np.isfinite(s["last_loss"])
     avatar, body, spec, _ = load_run(tmp_path / "run")
     assert body.name == "smplx" and spec.body_model_dir == str(tmp_path)
+    # the SMPLX+D baseline on the same subject: scans are the bare body, so no offsets, and the
+    # animated test frames reproduce the scans
+    from xavatar.animate.animator import animate
+    from xavatar.train.displacements import train_displacements
+
+    d = train_displacements(root, tmp_path / "smplx-d", body_model_dir=tmp_path)
+    assert d["mean_offset_mm"] < 0.1
+    a = animate(tmp_path / "smplx-d", root / "test" / "Take1", tmp_path / "anim")
+    assert a["frames"] == 2 and a["method"] == "smplx-d"
+    import trimesh
+
+    from xavatar.data.xhumans import read_scan_pkl
+
+    for k in range(2):
+        pred = trimesh.load(tmp_path / "anim" / f"{k:04d}_def.ply", process=False).vertices
+        scan = read_scan_pkl(root / "test" / "Take1" / "meshes_pkl" / f"mesh-f{k + 1:05d}.pkl")
+        assert np.abs(np.asarray(pred) - scan.vertices).max() < 1e-3
     with pytest.raises(XAvatarError, match="needs --body-model-dir"):
         train(root, tmp_path / "run2", body="smplx", max_steps=1)
