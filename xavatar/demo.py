@@ -135,7 +135,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     settings = settings or DEMO_PRESETS["default"]
     out = Path(out)
     _prepare(out, force)
-    (out / MARKER).write_text(json.dumps({"settings": _settings_dict(settings)}, indent=1))
+    (out / MARKER).write_text(json.dumps({"settings": asdict(settings)}, indent=1))
     t_start = time.perf_counter()
     stages = 8
     stage = iter(range(1, stages + 1))
@@ -239,10 +239,6 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     log.info("demo done in %.0f s: %s and %s", results["total_seconds"], md, page)
     return results
-
-
-def _settings_dict(settings: DemoSettings) -> dict:
-    return asdict(settings)
 
 
 def _settings_text(settings: DemoSettings, synth: dict) -> str:

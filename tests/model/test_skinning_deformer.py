@@ -180,5 +180,5 @@ def test_support_distance_empties_canonical_space_far_from_the_body(anny_body):
     with torch.no_grad():
         assert (avatar.canonical_occupancy(far[None], cond) < 0).all()
         assert (avatar.canonical_occupancy(near[None], cond) > 0).all()
-        avatar.support = None
+        avatar.prior.support = None
         assert (avatar.canonical_occupancy(far[None], cond) > 0).all()

@@ -52,14 +52,14 @@ class XAvatar(nn.Module):
             geometric_init=None if cfg.geometry_prior == "body" else "occupancy",
         )  # fmt: skip
         self.prior = None
-        self.support = cfg.support_distance
         if cfg.geometry_prior == "body":
             # a residual on top of the body: default init, zero bias (a ±1 logit ≈ ±3 mm start)
             with torch.no_grad():
                 self.shape_net.layers[-1].bias.zero_()
             faces = body.faces.cpu().numpy()
             self.prior = BodySDFPrior(body.canonical_vertices.detach().cpu().numpy(), faces,
-                                      _part_boxes(body, cfg, prior=True))  # fmt: skip
+                                      _part_boxes(body, cfg, prior=True),
+                                      support=cfg.support_distance)  # fmt: skip
         elif cfg.geometry_prior != "none":
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
         self.color_net = ImplicitMLP(
@@ -91,7 +91,7 @@ class XAvatar(nn.Module):
         """Occupancy logits at canonical points xc (B, …, 3) for conditions cond (B, C)."""
         c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
         logit = self.shape_net(xc, c)[..., 0]
-        return logit if self.prior is None else self.prior.combine(logit, xc, self.support)
+        return logit if self.prior is None else self.prior(logit, xc)
 
     def normals_and_color(
         self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False
@@ -105,7 +105,7 @@ class XAvatar(nn.Module):
             c = cond[:, None, :]
             logit, embedded, feature = self.shape_net(x, c, return_features=True)
             if self.prior is not None:
-                logit = self.prior.combine(logit[..., 0], x, self.support)[..., None]
+                logit = self.prior(logit[..., 0], x)[..., None]
             grad = torch.autograd.grad(logit.sum(), x, create_graph=create_graph)[0]
             _, jac = self.deformer.jacobian(x, tfs, create_graph=create_graph)
             if not create_graph:

@@ -27,8 +27,10 @@ TRUNCATION = 0.25
 
 
 class BodySDFPrior(nn.Module):
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000,
+                 support: float | None = None):  # fmt: skip
         super().__init__()
+        self.support = support
         self.grids = VoxelGrids(boxes)
         spec = np.ascontiguousarray(vertices, np.float32).tobytes()
         spec += repr([tuple(b[2]) for b in boxes]).encode() + f"trunc{TRUNCATION}".encode()
@@ -64,16 +66,12 @@ class BodySDFPrior(nn.Module):
         shape = xc.shape[:-1]
         return self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3)).reshape(shape)
 
-    def forward(self, xc: Tensor) -> Tensor:
-        """Prior logits at canonical points xc (…, 3) → (…)."""
-        return -PRIOR_SLOPE * self.distance(xc)
-
-    def combine(self, logit: Tensor, xc: Tensor, support: float | None) -> Tensor:
-        """Residual logits (…) at xc (…, 3) → prior + residual, and with ``support`` (m) capped
-        to empty beyond that distance from the body: canonical space far from the body is never
-        occupied (no "ghost" geometry that no training correspondence ever reaches)."""
+    def forward(self, logit: Tensor, xc: Tensor) -> Tensor:
+        """Residual logits (…) at xc (…, 3) → prior + residual, and with ``self.support`` (m)
+        capped to empty beyond that distance from the body: canonical space far from the body is
+        never occupied (no "ghost" geometry that no training correspondence ever reaches)."""
         d = self.distance(xc)
         out = logit - PRIOR_SLOPE * d
-        if support is not None:
-            out = torch.minimum(out, PRIOR_SLOPE * (support - d))
+        if self.support is not None:
+            out = torch.minimum(out, PRIOR_SLOPE * (self.support - d))
         return out
