@@ -1,10 +1,14 @@
 """Shared fixtures.  The Anny model is built once per test session (its ~50 s first build is
 cached on disk by xavatar; `.ci/run` warms that cache before pytest starts)."""
 
+import os
+
 import pytest
 import torch
 
-torch.set_num_threads(2)
+# Under pytest-xdist every worker gets one thread: two workers × two OpenMP threads on two cores
+# oversubscribe the CPU, and spinning OpenMP threads then slow the heavy tests many times over.
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 @pytest.fixture(scope="session")

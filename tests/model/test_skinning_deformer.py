@@ -34,6 +34,23 @@ def test_hierarchical_softmax_is_a_distribution_and_invertible(anny_body, smplx_
         assert (back - target.double()).abs().max() < 1e-4
 
 
+def test_body_only_initialisation_gives_rigid_hands(anny_body):
+    """The SNARF baseline's start: a field fitted to the body-only rig puts no weight on finger
+    bones at the hand surface (it must learn them), unlike the full template fit."""
+    cfg = ModelConfig(skinning="voxel", voxel_body_res=(20, 40, 32), voxel_part_res=(12, 12, 12))
+    hand = anny_body.canonical_vertices[anny_body.part_labels == PartLabel.LEFT_HAND]
+    group = anny_body.bone_groups["left_hand"]
+    wrist, fingers = group[0], group[1:]
+    fits = {}
+    for body_only in (False, True):
+        field = VoxelSkinningField(anny_body.parents, _part_boxes(anny_body, cfg))
+        field.fit_to(template_weight_fn(anny_body, body_only=body_only))
+        fits[body_only] = field(hand)
+    assert fits[True][:, fingers].sum(-1).max() < 1e-3
+    assert fits[True][:, wrist].mean() > 0.95
+    assert fits[False][:, fingers].sum(-1).mean() > 0.5
+
+
 def test_voxel_field_reproduces_template_weights_on_the_surface(anny_body, anny_voxel_field):
     v = anny_body.canonical_vertices[::5]
     w = anny_voxel_field(v)

@@ -275,6 +275,27 @@ class BodyModel(nn.Module, ABC):
             params = replace(params, shape=shape.reshape(1, -1))
         return self.forward(params)
 
+    def body_only_skinning_weights(self) -> Tensor:
+        """(V, J) skinning weights of a body-only rig: the weight of every bone below the head
+        (jaw, eyes) and below each wrist (fingers) is moved onto the head / that wrist, so hands
+        and face move rigidly, as with SMPL.  What a method without face and hand skinning
+        supervision (the SNARF baseline) may start from."""
+        hands = [self.bone_groups[g] for g in ("left_hand", "right_hand")]
+        # a hand group's root is its one bone whose parent lies outside the group
+        anchors = [self.bone_names.index("head")] + [
+            int(i) for g in hands for i in g.tolist() if self.parents[i] not in g.tolist()
+        ]
+        target = list(range(self.num_bones))
+        for j in range(self.num_bones):
+            k = j
+            while k >= 0 and k not in anchors:
+                k = self.parents[k]
+            if k >= 0:
+                target[j] = k
+        folded = torch.zeros_like(self.skinning_weights)
+        folded.index_add_(1, torch.tensor(target, device=folded.device), self.skinning_weights)
+        return folded
+
     def group_indices(self, group: str) -> Tensor:
         if group not in BONE_GROUP_NAMES:
             raise BodyModelError(f"unknown bone group {group!r}; choose from {BONE_GROUP_NAMES}")

@@ -27,11 +27,12 @@ log = logging.getLogger(__name__)
 INIT_VERSION = 1
 
 
-def template_weight_fn(body: BodyModel, k: int = 4):
+def template_weight_fn(body: BodyModel, k: int = 4, body_only: bool = False):
     """Skinning weights anywhere in canonical space: inverse-distance blend of the k nearest
-    canonical body vertices' weights."""
+    canonical body vertices' weights (``body_only``: of the body-only rig, rigid hands and
+    face, see :meth:`BodyModel.body_only_skinning_weights`)."""
     v = body.canonical_vertices.detach()
-    w = body.skinning_weights
+    w = body.body_only_skinning_weights() if body_only else body.skinning_weights
 
     def fn(x: torch.Tensor) -> torch.Tensor:
         out = []
@@ -44,18 +45,24 @@ def template_weight_fn(body: BodyModel, k: int = 4):
     return fn
 
 
-def _cache_key(body: BodyModel, avatar: XAvatar, steps: int) -> str:
+def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, body_only: bool) -> str:
     spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
             "model": asdict(avatar.cfg), "steps": steps, "version": INIT_VERSION}  # fmt: skip
+    if body_only:
+        spec["skinning"] = "body-only"
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cache=None) -> dict:
+def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cache=None,
+               body_only_skinning: bool = False) -> dict:  # fmt: skip
     """Pre-train ``avatar``'s geometry and skinning on the canonical body (or load the cache).
+
+    ``body_only_skinning``: the skinning targets are those of the body-only rig (rigid hands and
+    face) — the SNARF baseline, which has no face or hand skinning supervision.
 
     Returns {"cached": bool, "seconds": float, "accuracy": canonical occupancy accuracy}."""
     folder = (cache or cache_dir()) / "init"
-    path = folder / f"{_cache_key(body, avatar, steps)}.pt"
+    path = folder / f"{_cache_key(body, avatar, steps, body_only_skinning)}.pt"
     if path.exists():
         state = torch.load(path, map_location="cpu", weights_only=True)
         avatar.shape_net.load_state_dict(state["shape_net"])
@@ -63,7 +70,7 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
         return {"cached": True, "seconds": 0.0, "accuracy": state["accuracy"]}
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    weight_fn = template_weight_fn(body)
+    weight_fn = template_weight_fn(body, body_only=body_only_skinning)
     field = avatar.deformer.skinning
     if isinstance(field, VoxelSkinningField):
         field.fit_to(weight_fn)

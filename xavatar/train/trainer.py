@@ -174,7 +174,9 @@ def train(
     """Train an avatar; returns a summary (steps, seconds, s/it, validation accuracy).
 
     ``method``: "xavatar", or "snarf" — the SNARF baseline through the same pipeline: all-bone
-    initialisation, no part-aware sampling, body-only conditioning, no surface skinning loss.
+    initialisation, no part-aware sampling, body-only conditioning, and no face or hand skinning
+    supervision (no surface skinning loss; its skinning starts from the body-only rig, whose
+    hands and face are rigid, and must learn fingers and jaw from occupancy alone).
     """
     if method not in ("xavatar", "snarf"):
         raise XAvatarError(f"unknown method {method!r}; use xavatar or snarf")
@@ -240,7 +242,8 @@ def train(
         rng = np.random.default_rng(seed + rank + start_step)
         torch.set_rng_state(ckpt["torch_rng"])
     else:
-        init_info = initialise(avatar, body_model, cfg.init_steps, seed)
+        init_info = initialise(avatar, body_model, cfg.init_steps, seed,
+                               body_only_skinning=spec.method == "snarf")
         log.info("initialisation: %s (%.1f s)", "cached" if init_info["cached"] else "pre-trained",
                  init_info["seconds"])  # fmt: skip
         (out / "config.json").write_text(
