@@ -242,8 +242,9 @@ def train(
         rng = np.random.default_rng(seed + rank + start_step)
         torch.set_rng_state(ckpt["torch_rng"])
     else:
-        init_info = initialise(avatar, body_model, cfg.init_steps, seed,
-                               body_only_skinning=spec.method == "snarf")
+        init_info = initialise(
+            avatar, body_model, cfg.init_steps, seed, body_only_skinning=spec.method == "snarf"
+        )
         log.info("initialisation: %s (%.1f s)", "cached" if init_info["cached"] else "pre-trained",
                  init_info["seconds"])  # fmt: skip
         (out / "config.json").write_text(
