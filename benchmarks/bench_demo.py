@@ -6,6 +6,7 @@ table, the paper's orderings and the timings to benchmarks/results/demo_<preset>
 
 import argparse
 import json
+import logging
 import tempfile
 from pathlib import Path
 
@@ -18,6 +19,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="keep the demo folder here")
     ap.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # the demo's stage lines
     name = "default" if args.default else "quick"
     with tempfile.TemporaryDirectory() as tmp:
         r = run_demo(args.out or Path(tmp) / "demo", demo_settings(not args.default))

@@ -256,3 +256,10 @@ def test_body_only_skinning_folds_fingers_jaw_and_eyes(body):
     assert torch.equal(folded[~moved], w[~moved])
     # the head gains exactly the jaw and eye mass
     assert torch.allclose(folded[:, head], w[:, head] + w[:, below_head].sum(-1), atol=1e-6)
+    # spread: 10 % of the wrist weight goes evenly to the fingers, wherever the vertex is
+    spread = body.body_only_skinning_weights(0.1)
+    assert torch.allclose(spread.sum(-1), torch.ones(len(w)), atol=1e-5)
+    lw, lf = wrists[0], [i for i in body.bone_groups["left_hand"].tolist() if i != wrists[0]]
+    assert torch.allclose(spread[:, lw], 0.9 * folded[:, lw], atol=1e-6)
+    even = (0.1 * folded[:, lw] / len(lf))[:, None].expand(-1, len(lf))
+    assert torch.allclose(spread[:, lf], even, atol=1e-6)

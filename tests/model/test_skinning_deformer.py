@@ -10,7 +10,7 @@ from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP, PositionalEncoding
 from xavatar.model.skinning import HierarchicalSoftmax, MLPSkinningField, VoxelSkinningField
-from xavatar.train.init import template_weight_fn
+from xavatar.train.init import BODY_ONLY_SPREAD, template_weight_fn
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +35,9 @@ def test_hierarchical_softmax_is_a_distribution_and_invertible(anny_body, smplx_
 
 
 def test_body_only_initialisation_gives_rigid_hands(anny_body):
-    """The SNARF baseline's start: a field fitted to the body-only rig puts no weight on finger
-    bones at the hand surface (it must learn them), unlike the full template fit."""
+    """The SNARF baseline's start: a field fitted to the body-only rig puts only the even
+    ``BODY_ONLY_SPREAD`` on the finger bones at the hand surface (it must learn them), unlike
+    the full template fit."""
     cfg = ModelConfig(skinning="voxel", voxel_body_res=(20, 40, 32), voxel_part_res=(12, 12, 12))
     hand = anny_body.canonical_vertices[anny_body.part_labels == PartLabel.LEFT_HAND]
     group = anny_body.bone_groups["left_hand"]
@@ -46,8 +47,12 @@ def test_body_only_initialisation_gives_rigid_hands(anny_body):
         field = VoxelSkinningField(anny_body.parents, _part_boxes(anny_body, cfg))
         field.fit_to(template_weight_fn(anny_body, body_only=body_only))
         fits[body_only] = field(hand)
-    assert fits[True][:, fingers].sum(-1).max() < 1e-3
-    assert fits[True][:, wrist].mean() > 0.95
+    spread = BODY_ONLY_SPREAD
+    hand_mass = fits[True][:, group].sum(-1)  # < 1 near the wrist, where the forearm blends in
+    finger_mass = fits[True][:, fingers].sum(-1)
+    assert (finger_mass - spread * hand_mass).abs().max() < 2e-3  # even share, not learned yet
+    assert fits[True][:, fingers].std(-1).max() < 1e-3
+    assert fits[True][:, wrist].mean() > 0.95 - spread
     assert fits[False][:, fingers].sum(-1).mean() > 0.5
 
 

@@ -275,16 +275,19 @@ class BodyModel(nn.Module, ABC):
             params = replace(params, shape=shape.reshape(1, -1))
         return self.forward(params)
 
-    def body_only_skinning_weights(self) -> Tensor:
+    def body_only_skinning_weights(self, spread: float = 0.0) -> Tensor:
         """(V, J) skinning weights of a body-only rig: the weight of every bone below the head
         (jaw, eyes) and below each wrist (fingers) is moved onto the head / that wrist, so hands
         and face move rigidly, as with SMPL.  What a method without face and hand skinning
-        supervision (the SNARF baseline) may start from."""
-        hands = [self.bone_groups[g] for g in ("left_hand", "right_hand")]
+        supervision (the SNARF baseline) may start from.
+
+        ``spread``: share of each head / wrist weight then spread evenly over the bones folded
+        into it — no information on where fingers are, but not exactly zero either, so that a
+        learned field starting here can still grow finger and jaw weights."""
+        hands = [self.bone_groups[g].tolist() for g in ("left_hand", "right_hand")]
         # a hand group's root is its one bone whose parent lies outside the group
-        anchors = [self.bone_names.index("head")] + [
-            int(i) for g in hands for i in g.tolist() if self.parents[i] not in g.tolist()
-        ]
+        anchors = [self.bone_names.index("head")]
+        anchors += [i for g in hands for i in g if self.parents[i] not in g]
         target = list(range(self.num_bones))
         for j in range(self.num_bones):
             k = j
@@ -292,8 +295,15 @@ class BodyModel(nn.Module, ABC):
                 k = self.parents[k]
             if k >= 0:
                 target[j] = k
-        folded = torch.zeros_like(self.skinning_weights)
-        folded.index_add_(1, torch.tensor(target, device=folded.device), self.skinning_weights)
+        w = self.skinning_weights
+        folded = torch.zeros_like(w)
+        folded.index_add_(1, torch.tensor(target, device=w.device), w)
+        if spread > 0:
+            for a in anchors:
+                below = [j for j in range(self.num_bones) if target[j] == a and j != a]
+                share = folded[:, a] * spread
+                folded[:, a] -= share
+                folded[:, below] += share[:, None] / len(below)
         return folded
 
     def group_indices(self, group: str) -> Tensor:

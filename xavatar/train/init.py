@@ -25,6 +25,11 @@ from xavatar.train.losses import BodyPriors, joint_skinning_loss
 
 log = logging.getLogger(__name__)
 INIT_VERSION = 1
+#: Share of each wrist / head weight that the body-only start (the SNARF baseline) spreads evenly
+#: over the finger / jaw / eye bones: a field fitted to exact zeros sits in saturated softmax
+#: logits that Adam cannot move within a CPU run (measured: finger weight 0.0002 after 135 steps),
+#: which would freeze the hands rather than leave them to be learned.
+BODY_ONLY_SPREAD = 0.02
 
 
 def template_weight_fn(body: BodyModel, k: int = 4, body_only: bool = False):
@@ -32,7 +37,7 @@ def template_weight_fn(body: BodyModel, k: int = 4, body_only: bool = False):
     canonical body vertices' weights (``body_only``: of the body-only rig, rigid hands and
     face, see :meth:`BodyModel.body_only_skinning_weights`)."""
     v = body.canonical_vertices.detach()
-    w = body.body_only_skinning_weights() if body_only else body.skinning_weights
+    w = body.body_only_skinning_weights(BODY_ONLY_SPREAD) if body_only else body.skinning_weights
 
     def fn(x: torch.Tensor) -> torch.Tensor:
         out = []
@@ -49,7 +54,7 @@ def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, body_only: bool) ->
     spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
             "model": asdict(avatar.cfg), "steps": steps, "version": INIT_VERSION}  # fmt: skip
     if body_only:
-        spec["skinning"] = "body-only"
+        spec["skinning"] = f"body-only {BODY_ONLY_SPREAD}"
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
