@@ -254,7 +254,10 @@ def test_body_only_skinning_folds_fingers_jaw_and_eyes(body):
     moved = w[:, fingers + below_head].sum(-1) > 0
     assert moved.any()
     assert torch.equal(folded[~moved], w[~moved])
-    # the head gains exactly the jaw and eye mass
+    # each wrist gains exactly its fingers' mass, the head exactly the jaw and eye mass
+    for g, wrist in zip(("left_hand", "right_hand"), wrists, strict=True):
+        own = [i for i in body.bone_groups[g].tolist() if i != wrist]
+        assert torch.allclose(folded[:, wrist], w[:, wrist] + w[:, own].sum(-1), atol=1e-6)
     assert torch.allclose(folded[:, head], w[:, head] + w[:, below_head].sum(-1), atol=1e-6)
     # spread: 10 % of the wrist weight goes evenly to the fingers, wherever the vertex is
     spread = body.body_only_skinning_weights(0.1)
@@ -263,3 +266,7 @@ def test_body_only_skinning_folds_fingers_jaw_and_eyes(body):
     assert torch.allclose(spread[:, lw], 0.9 * folded[:, lw], atol=1e-6)
     even = (0.1 * folded[:, lw] / len(lf))[:, None].expand(-1, len(lf))
     assert torch.allclose(spread[:, lf], even, atol=1e-6)
+    even = (0.1 * folded[:, head] / len(below_head))[:, None].expand(-1, len(below_head))
+    assert torch.allclose(spread[:, below_head], even, atol=1e-6)
+    with pytest.raises(ValueError):
+        body.body_only_skinning_weights(1.0)

@@ -275,15 +275,10 @@ class BodyModel(nn.Module, ABC):
             params = replace(params, shape=shape.reshape(1, -1))
         return self.forward(params)
 
-    def body_only_skinning_weights(self, spread: float = 0.0) -> Tensor:
-        """(V, J) skinning weights of a body-only rig: the weight of every bone below the head
-        (jaw, eyes) and below each wrist (fingers) is moved onto the head / that wrist, so hands
-        and face move rigidly, as with SMPL.  What a method without face and hand skinning
-        supervision (the SNARF baseline) may start from.
-
-        ``spread``: share of each head / wrist weight then spread evenly over the bones folded
-        into it — no information on where fingers are, but not exactly zero either, so that a
-        learned field starting here can still grow finger and jaw weights."""
+    def body_only_bone_map(self) -> list[int]:
+        """(J,) the bone each bone becomes in the body-only rig: bones below the head (jaw,
+        eyes) and below each wrist (fingers) map to the head / that wrist, all others to
+        themselves."""
         hands = [self.bone_groups[g].tolist() for g in ("left_hand", "right_hand")]
         # a hand group's root is its one bone whose parent lies outside the group
         anchors = [self.bone_names.index("head")]
@@ -295,15 +290,29 @@ class BodyModel(nn.Module, ABC):
                 k = self.parents[k]
             if k >= 0:
                 target[j] = k
+        return target
+
+    def body_only_skinning_weights(self, spread: float = 0.0) -> Tensor:
+        """(V, J) skinning weights of the body-only rig (:meth:`body_only_bone_map`): finger
+        weights moved onto the wrists, jaw and eye weights onto the head, so hands and face move
+        rigidly, as with SMPL.  What a method without face and hand skinning supervision (the
+        SNARF baseline) may start from.
+
+        ``spread`` (in [0, 1)): share of each head / wrist weight then spread evenly over the
+        bones folded into it — no information on where fingers are, but not exactly zero
+        either, so that a learned field starting here can still grow finger and jaw weights."""
+        if not 0 <= spread < 1:
+            raise ValueError(f"spread must be in [0, 1), not {spread}")
+        target = self.body_only_bone_map()
         w = self.skinning_weights
         folded = torch.zeros_like(w)
         folded.index_add_(1, torch.tensor(target, device=w.device), w)
-        if spread > 0:
-            for a in anchors:
-                below = [j for j in range(self.num_bones) if target[j] == a and j != a]
-                share = folded[:, a] * spread
-                folded[:, a] -= share
-                folded[:, below] += share[:, None] / len(below)
+        anchors = sorted({t for j, t in enumerate(target) if t != j})
+        for a in anchors if spread > 0 else []:
+            below = [j for j, t in enumerate(target) if t == a and j != a]
+            share = folded[:, a] * spread
+            folded[:, a] -= share
+            folded[:, below] += share[:, None] / len(below)
         return folded
 
     def group_indices(self, group: str) -> Tensor:

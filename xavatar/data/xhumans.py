@@ -231,6 +231,13 @@ class Take:
     def atlas_file(self, frame: int) -> Path:
         return self.path / "meshes_pkl" / f"atlas-f{frame:05d}.pkl"
 
+    def scan_colors(self, frame: int, scan: ScanMesh) -> np.ndarray | None:
+        """(Vs, 3) uint8 vertex colours of ``scan`` (this frame's mesh) baked from the frame's
+        texture atlas, or None when the scan has no UVs or the atlas is missing."""
+        if scan.uvs is None or not self.atlas_file(frame).exists():
+            return None
+        return bake_vertex_colors(scan.uvs, read_atlas_pkl(self.atlas_file(frame)))
+
     def params_file(self, frame: int) -> Path:
         suffix = self.params_dir.lower()
         return self.path / self.params_dir / f"mesh-f{frame:05d}_{suffix}.pkl"
@@ -381,8 +388,9 @@ def colored_scan(take: Take, frame: int):
     scan = read_scan_pkl(src)
     if scan.uvs is None:
         raise DataError(f"{src}: no 'uvs' to bake colours from")
-    atlas = read_atlas_pkl(take.atlas_file(frame))
-    colors = bake_vertex_colors(scan.uvs, atlas)
+    colors = take.scan_colors(frame, scan)
+    if colors is None:
+        raise DataError(f"missing file {take.atlas_file(frame)} (the scan's texture atlas)")
     mesh = trimesh.Trimesh(scan.vertices, scan.faces, vertex_normals=scan.normals,
                            vertex_colors=colors, process=False)  # fmt: skip
     ply.parent.mkdir(exist_ok=True)

@@ -17,7 +17,7 @@ from torch import Tensor
 from xavatar.body import PartLabel, create_body_model
 from xavatar.body.base import BodyModel
 from xavatar.data.params import read_take_params
-from xavatar.data.xhumans import Subject, bake_vertex_colors, read_atlas_pkl, read_scan_pkl
+from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -69,10 +69,8 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
                 continue
             scan = read_scan_pkl(take.mesh_file(f))
             v = scan.vertices - transl[i].numpy()
-            if scan.uvs is not None and take.atlas_file(f).exists():
-                colors = bake_vertex_colors(scan.uvs, read_atlas_pkl(take.atlas_file(f))) / 255.0
-            else:
-                colors = np.full((len(v), 3), 0.5)
+            baked = take.scan_colors(f, scan)
+            colors = np.full((len(v), 3), 0.5) if baked is None else baked / 255.0
             reg_v = out.vertices[i].numpy()
             _, nearest = cKDTree(reg_v).query(v)
             mesh = trimesh.Trimesh(v, scan.faces, process=False)

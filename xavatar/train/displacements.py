@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from xavatar.data.params import read_take_params
-from xavatar.data.xhumans import Subject, bake_vertex_colors, read_atlas_pkl, read_scan_pkl
+from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import XAvatarError
 from xavatar.io import require_empty_dir
 from xavatar.model.displaced import DisplacedBody, vertex_rotations
@@ -62,8 +62,8 @@ def fit_displacements(
             d_rest = torch.linalg.solve(rot[i], d_posed[..., None])[..., 0].numpy()
             sum_d[ok] += d_rest[ok]
             count += ok
-            if scan.uvs is not None and take.atlas_file(frame).exists():
-                colors = bake_vertex_colors(scan.uvs, read_atlas_pkl(take.atlas_file(frame)))
+            colors = take.scan_colors(frame, scan)
+            if colors is not None:
                 nearest = cKDTree(scan.vertices).query(closest)[1]
                 sum_c[ok] += colors[nearest[ok]] / 255.0
             else:

@@ -54,7 +54,7 @@ def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, body_only: bool) ->
     spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
             "model": asdict(avatar.cfg), "steps": steps, "version": INIT_VERSION}  # fmt: skip
     if body_only:
-        spec["skinning"] = f"body-only {BODY_ONLY_SPREAD}"
+        spec["skinning"] = f"body-only/2 spread {BODY_ONLY_SPREAD}"  # /2: no folded joints
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -84,7 +84,7 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
     )
     v = np.asarray(mesh.vertices)
     lo, hi = avatar.bbox_min.numpy(), avatar.bbox_max.numpy()
-    priors = BodyPriors(body)
+    priors = BodyPriors(body, body_only=body_only_skinning)
     params = [p for p in avatar.shape_net.parameters()]
     if not isinstance(field, VoxelSkinningField):
         params += list(field.parameters())

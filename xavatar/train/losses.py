@@ -11,7 +11,10 @@ from xavatar.body.parts import PartLabel
 class BodyPriors:
     """Canonical-space samples from the body model that the skinning/bone losses use."""
 
-    def __init__(self, body: BodyModel, points_per_bone: int = 5) -> None:
+    def __init__(self, body: BodyModel, points_per_bone: int = 5, body_only: bool = False) -> None:
+        """``body_only``: the joint targets leave out the joints of finger, jaw and eye bones
+        (those the body-only rig folds away) — the SNARF baseline's bone bootstrap has no hand
+        or face joints, as SNARF on SMPL has none."""
         j = body.canonical_joints.detach()
         parents = body.parents
         # bones as parent → child segments longer than 5 mm (Anny has coincident heads)
@@ -25,8 +28,12 @@ class BodyPriors:
         for c in range(1, n):
             target[c - 1, c] += 0.5
             target[c - 1, parents[c]] += 0.5
-        self.joints = j[1:]
-        self.joint_targets = target
+        keep = torch.arange(1, n)
+        if body_only:
+            folded = body.body_only_bone_map()
+            keep = torch.tensor([c for c in range(1, n) if folded[c] == c])
+        self.joints = j[keep]
+        self.joint_targets = target[keep - 1]
         labels = body.part_labels
         fh = (
             (labels == PartLabel.FACE)

@@ -175,8 +175,9 @@ def train(
 
     ``method``: "xavatar", or "snarf" — the SNARF baseline through the same pipeline: all-bone
     initialisation, no part-aware sampling, body-only conditioning, and no face or hand skinning
-    supervision (no surface skinning loss; its skinning starts from the body-only rig, whose
-    hands and face are rigid, and must learn fingers and jaw from occupancy alone).
+    supervision (no surface skinning loss, no joint targets at finger/jaw/eye joints; its
+    skinning starts from the body-only rig, whose hands and face are rigid, and must learn
+    fingers and jaw from occupancy alone).
     """
     if method not in ("xavatar", "snarf"):
         raise XAvatarError(f"unknown method {method!r}; use xavatar or snarf")
@@ -251,7 +252,7 @@ def train(
             json.dumps({"format": RUN_FORMAT, "run": asdict(spec)}, indent=1)
         )
     avatar.to(dev)
-    priors = L.BodyPriors(body_model).to(dev)
+    priors = L.BodyPriors(body_model, body_only=spec.method == "snarf").to(dev)
     step_module: nn.Module = TrainStep(avatar, priors, preset_obj)
     if distributed:
         if not torch.distributed.is_initialized():
