@@ -204,3 +204,31 @@ def test_support_distance_empties_canonical_space_far_from_the_body(anny_body):
         assert (avatar.canonical_occupancy(near[None], cond) > 0).all()
         avatar.prior.support = None
         assert (avatar.canonical_occupancy(far[None], cond) > 0).all()
+
+
+def test_voxel_total_variation_matches_hand_computed_values():
+    """A constant field has TV 0; a two-bone ramp along x over W voxels has, per voxel pair,
+    Σ_bones (1/(W−1))² = 2/(W−1)² on the x axis and 0 on the others; descending the term
+    smooths a noisy field."""
+    res = (3, 4, 6)  # D (z), H (y), W (x)
+    box = (torch.zeros(3), torch.ones(3), res)
+    field = VoxelSkinningField([-1, 0], [box])
+    field.fit_to(lambda x: torch.tensor([[0.3, 0.7]]).expand(len(x), -1))
+    assert field.total_variation().item() < 1e-10
+    field.fit_to(lambda x: torch.stack([x[:, 0], 1 - x[:, 0]], -1))
+    expected = 2 / (res[2] - 1) ** 2
+    assert abs(field.total_variation().item() - expected) < 1e-4 * expected
+    torch.manual_seed(0)
+    with torch.no_grad():
+        field.logits[0].normal_(0, 0.1)  # noisy voxels (effective logits ×20)
+    field.clear_cache()
+    noisy = field.total_variation().item()
+    opt = torch.optim.Adam(field.parameters(), lr=1e-2)
+    for _ in range(20):
+        field.clear_cache()
+        loss = field.total_variation()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    field.clear_cache()
+    assert field.total_variation().item() < 0.5 * noisy

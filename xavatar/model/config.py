@@ -71,6 +71,8 @@ class TrainConfig:
     lambda_bone: float = 1.0
     lambda_joint: float = 10.0
     lambda_surface: float = 10.0
+    lambda_tv: float = 0.0
+    """Weight of the voxel skinning field's total-variation term (0: off; MLP fields have none)."""
     part_aware: bool = True
     """Part-aware sampling and initialisation (False: SNARF-style, all points use "full")."""
     init_steps: int = 2000

@@ -210,6 +210,18 @@ class VoxelSkinningField(nn.Module):
         self._cache[grad] = (key, w)
         return w
 
+    def total_variation(self) -> Tensor:
+        """Smoothness of the field: squared weight difference (summed over bones) between
+        neighbouring voxels, averaged per axis and summed over axes and boxes.  Free voxels
+        that drift apart make forward skinning stretch canonical faces into spikes; Fast-SNARF
+        regularises its voxel logits with a total-variation term for the same reason."""
+        total = self.logits[0].new_zeros(())
+        for w, (d, h, wd) in zip(self.voxel_weights(), self.grids.res, strict=True):
+            grid = w.view(d, h, wd, -1)
+            for axis in range(3):
+                total = total + grid.diff(dim=axis).pow(2).sum(-1).mean()
+        return total
+
     def clear_cache(self) -> None:
         """Forget cached voxel weights (call once per training step, before the forward)."""
         self._cache = {}

@@ -74,6 +74,8 @@ class TrainStep(nn.Module):
             terms["joint"] = L.joint_skinning_loss(a, self.priors)
         if c.lambda_surface:
             terms["surface"] = L.surface_skinning_loss(a, self.priors)
+        if c.lambda_tv and hasattr(a.deformer.skinning, "total_variation"):
+            terms["tv"] = a.deformer.skinning.total_variation()
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
         if c.lambda_normal > 0 or use_rgb:
             # surface points: find their canonical correspondences (full init set), then
@@ -90,7 +92,7 @@ class TrainStep(nn.Module):
                 terms["rgb"] = (rgb - batch.surface_colors).abs().sum(-1)[ok].mean()
         weights = {"occ": c.lambda_occ, "bone": c.lambda_bone, "joint": c.lambda_joint,
                    "surface": c.lambda_surface, "normal": c.lambda_normal,
-                   "rgb": c.lambda_rgb}  # fmt: skip
+                   "rgb": c.lambda_rgb, "tv": c.lambda_tv}  # fmt: skip
         terms["total"] = sum(weights[k] * v for k, v in terms.items())
         return terms
 
@@ -266,7 +268,7 @@ def train(
     log_file = open(log_path, "w" if new_log else "a", newline="")
     writer = csv.writer(log_file)
     if new_log:
-        writer.writerow(["step", "total", "occ", "bone", "joint", "surface", "normal", "rgb",
+        writer.writerow(["step", "total", "occ", "bone", "joint", "surface", "normal", "rgb", "tv",
                          "s_per_it", "points_per_s"])  # fmt: skip
     val_log = open(val_path, "w" if new_log else "a", newline="")
     val_writer = csv.writer(val_log)
@@ -312,7 +314,8 @@ def train(
         n_points = batch.points.shape[0] * batch.points.shape[1]
         if is_main and (step % cfg.log_every == 0 or step == steps - 1):
             writer.writerow([step] + [f"{values.get(k, float('nan')):.6f}" for k in
-                            ("total", "occ", "bone", "joint", "surface", "normal", "rgb")]
+                            ("total", "occ", "bone", "joint", "surface", "normal", "rgb",
+                             "tv")]
                             + [f"{dt:.4f}", f"{n_points / dt:.1f}"])  # fmt: skip
             log_file.flush()
             bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
