@@ -307,12 +307,12 @@ class BodyModel(nn.Module, ABC):
         w = self.skinning_weights
         folded = torch.zeros_like(w)
         folded.index_add_(1, torch.tensor(target, device=w.device), w)
-        anchors = sorted({t for j, t in enumerate(target) if t != j})
-        for a in anchors if spread > 0 else []:
-            below = [j for j, t in enumerate(target) if t == a and j != a]
-            share = folded[:, a] * spread
-            folded[:, a] -= share
-            folded[:, below] += share[:, None] / len(below)
+        if spread > 0:
+            for a in sorted({t for j, t in enumerate(target) if t != j}):
+                below = [j for j, t in enumerate(target) if t == a and j != a]
+                share = folded[:, a] * spread
+                folded[:, a] -= share
+                folded[:, below] += share[:, None] / len(below)
         return folded
 
     def group_indices(self, group: str) -> Tensor:

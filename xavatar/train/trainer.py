@@ -38,6 +38,8 @@ from xavatar.train.init import initialise
 
 log = logging.getLogger(__name__)
 RUN_FORMAT = "xavatar-run/1"
+#: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
+LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv")
 
 
 @dataclass
@@ -90,10 +92,7 @@ class TrainStep(nn.Module):
                 terms["normal"] = diff[ok[:, :k]].mean()
             if use_rgb and ok.any():
                 terms["rgb"] = (rgb - batch.surface_colors).abs().sum(-1)[ok].mean()
-        weights = {"occ": c.lambda_occ, "bone": c.lambda_bone, "joint": c.lambda_joint,
-                   "surface": c.lambda_surface, "normal": c.lambda_normal,
-                   "rgb": c.lambda_rgb, "tv": c.lambda_tv}  # fmt: skip
-        terms["total"] = sum(weights[k] * v for k, v in terms.items())
+        terms["total"] = sum(getattr(c, f"lambda_{k}") * v for k, v in terms.items())
         return terms
 
 
@@ -216,6 +215,8 @@ def train(
     subject = Subject.open(spec.subject)
     preset_obj = Preset.from_dict(spec.preset)
     cfg = preset_obj.train
+    # SNARF has no face or hand skinning supervision: body-only skinning start and joint targets
+    body_only = spec.method == "snarf"
     steps = max_steps if max_steps is not None else cfg.steps
     if steps < 0:
         raise XAvatarError("--max-steps must be ≥ 0")
@@ -246,7 +247,7 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
     else:
         init_info = initialise(
-            avatar, body_model, cfg.init_steps, seed, body_only_skinning=spec.method == "snarf"
+            avatar, body_model, cfg.init_steps, seed, body_only_skinning=body_only
         )
         log.info("initialisation: %s (%.1f s)", "cached" if init_info["cached"] else "pre-trained",
                  init_info["seconds"])  # fmt: skip
@@ -254,7 +255,7 @@ def train(
             json.dumps({"format": RUN_FORMAT, "run": asdict(spec)}, indent=1)
         )
     avatar.to(dev)
-    priors = L.BodyPriors(body_model, body_only=spec.method == "snarf").to(dev)
+    priors = L.BodyPriors(body_model, body_only=body_only).to(dev)
     step_module: nn.Module = TrainStep(avatar, priors, preset_obj)
     if distributed:
         if not torch.distributed.is_initialized():
@@ -268,8 +269,7 @@ def train(
     log_file = open(log_path, "w" if new_log else "a", newline="")
     writer = csv.writer(log_file)
     if new_log:
-        writer.writerow(["step", "total", "occ", "bone", "joint", "surface", "normal", "rgb", "tv",
-                         "s_per_it", "points_per_s"])  # fmt: skip
+        writer.writerow(["step", "total", *LOSS_TERMS, "s_per_it", "points_per_s"])
     val_log = open(val_path, "w" if new_log else "a", newline="")
     val_writer = csv.writer(val_log)
     if new_log:
@@ -314,8 +314,7 @@ def train(
         n_points = batch.points.shape[0] * batch.points.shape[1]
         if is_main and (step % cfg.log_every == 0 or step == steps - 1):
             writer.writerow([step] + [f"{values.get(k, float('nan')):.6f}" for k in
-                            ("total", "occ", "bone", "joint", "surface", "normal", "rgb",
-                             "tv")]
+                            ("total", *LOSS_TERMS)]
                             + [f"{dt:.4f}", f"{n_points / dt:.1f}"])  # fmt: skip
             log_file.flush()
             bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
