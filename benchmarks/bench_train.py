@@ -19,13 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from xavatar.data.subject_body import open_subject_body
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
 from xavatar.model.avatar import XAvatar
 from xavatar.model.config import get_preset
 from xavatar.train import losses as L
-from xavatar.train.data import load_frames, open_subject_body, sample_batch
+from xavatar.train.data import load_frames, sample_batch
 from xavatar.train.init import initialise
 from xavatar.train.trainer import TrainStep, train
 

@@ -80,3 +80,18 @@ def minimal_subject(tmp_path_factory, anny_body):
                       atlas_size=64, seed=3)  # fmt: skip
     synthesize_subject(out, cfg, force=True)
     return out
+
+
+#: Training sizes small enough for tests (dotted config fields of the neural methods).
+SMALL = {"train.points_per_frame": 600, "train.normal_points": 40, "train.color_points": 100,
+         "train.val_points": 1500, "train.log_every": 1, "train.rgb_start": 2,
+         "train.val_every": 100}  # fmt: skip
+
+
+def small_config(method: str = "xavatar", preset: str = "quick", **fields):
+    """A neural method's preset at test sizes; ``fields`` override more (``train__steps=3``)."""
+    from xavatar.methods import get_method, set_fields
+
+    config = get_method(method).config(preset)
+    set_fields(config, {**SMALL, **{k.replace("__", "."): v for k, v in fields.items()}})
+    return config

@@ -4,20 +4,19 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.conftest import small_config
 from xavatar.animate.animator import animate
 from xavatar.cli import main
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError
 from xavatar.eval.evaluate import evaluate
-from xavatar.train.trainer import train
+from xavatar.methods import get_method
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tiny_subject, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    train(tiny_subject, out, preset="quick", max_steps=3,
-          overrides={"points_per_frame": 600, "normal_points": 40, "color_points": 100,
-                     "val_every": 100})  # fmt: skip
+    get_method("xavatar").fit(tiny_subject, out, small_config(train__steps=3), force=True)
     return out
 
 

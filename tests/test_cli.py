@@ -109,3 +109,27 @@ def test_demo_refreshes_only_its_own_folder(tmp_path):
     with pytest.raises(XAvatarError, match="not empty"):
         _prepare(other, force=False)
     assert (other / "notes.txt").read_text() == "keep"
+
+
+def test_train_help_is_generated_from_the_chosen_preset(capsys):
+    """Every config field is a flag, and --preset sets the defaults shown."""
+    assert main(["train", "--help"]) == 0
+    quick = capsys.readouterr().out
+    assert "--train.lambda-tv" in quick and "--model.shape-width" in quick
+    assert "(default: 128)" in quick.split("--model.shape-width")[1][:200]
+    assert main(["train", "--preset", "paper", "--help"]) == 0
+    paper = capsys.readouterr().out
+    assert "(default: 512)" in paper.split("--model.shape-width")[1][:200]
+    assert main(["baseline", "snarf", "--help"]) == 0
+    snarf = capsys.readouterr().out
+    assert "(default: pose)" in snarf.split("--model.condition")[1][:200]
+
+
+def test_unknown_commands_and_baselines_are_one_line_errors(capsys):
+    for argv, needle in ((["fly"], "unknown command 'fly'"),
+                         (["baseline", "scanimate"], "unknown baseline 'scanimate'"),
+                         (["baseline", "snarf", "--preset", "huge", "--out", "x"],
+                          "unknown preset 'huge'")):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err

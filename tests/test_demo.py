@@ -17,8 +17,8 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
     settings = DemoSettings(
         SynthConfig(train_takes=1, test_takes=1, frames=3, test_frames=2, atlas_size=128),
         steps=4, resolution=96, samples=2000, renders=2,
-        overrides={"points_per_frame": 400, "val_points": 300, "normal_points": 20,
-                   "color_points": 60},
+        overrides={"train.points_per_frame": 400, "train.val_points": 300,
+                   "train.normal_points": 20, "train.color_points": 60},
     )  # fmt: skip
     r = run_demo(out, settings)
     text = (out / "report.md").read_text()
@@ -35,9 +35,11 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
             assert f"{r['means'][method][f'{part}/cd']:.2f}" in rows[method]
         assert f"<td>{method}</td>" in html
     # the three methods were really different runs and every stage left its files
-    spec = json.loads((out / "runs" / "snarf" / "config.json").read_text())["run"]
-    assert spec["method"] == "snarf" and spec["preset"]["train"]["part_aware"] is False
-    assert spec["preset"]["train"]["lambda_surface"] == 0
+    record = json.loads((out / "runs" / "snarf" / "config.json").read_text())
+    assert record["method"] == "snarf" and record["config"]["train"]["part_aware"] is False
+    assert record["config"]["train"]["lambda_surface"] == 0
+    assert record["config"]["train"]["points_per_frame"] == 400  # the demo's overrides
+    assert record["config"]["model"]["condition"] == "pose"
     for method in ("smplx-d", "snarf", "xavatar"):
         assert len(list((out / "pred" / method / "Take1").glob("*_def.ply"))) == 2
         assert (out / "metrics" / f"{method}.json").exists()

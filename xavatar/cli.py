@@ -116,100 +116,6 @@ def synth(
     )
 
 
-def train(
-    data: Path,
-    out: Path,
-    mode: Literal["scan", "rgbd"] = "scan",
-    body: Literal["anny", "smplx"] | None = None,
-    body_model_dir: Path | None = None,
-    preset: str = "quick",
-    max_steps: int | None = None,
-    device: str = "cpu",
-    seed: int = 0,
-    resume: bool = False,
-    force: bool = False,
-) -> None:
-    """Learn an avatar from a subject's posed scans (X-Humans layout).
-
-    Writes OUT/config.json, OUT/checkpoints/last.pt, OUT/log.csv (losses, s/it, points/s) and
-    OUT/val.csv (held-out occupancy accuracy on the test takes).  Multi-GPU: launch with
-    `torchrun --nproc-per-node K -m xavatar.cli train ...` (PyTorch DDP).
-
-    Args:
-        data: subject folder (train/ and test/ takes).
-        out: run folder (must be empty unless --resume or --force).
-        mode: scan (occupancy from textured scans); rgbd is a later issue.
-        body: body model; default: the one the subject is registered with.
-        body_model_dir: folder with SMPLX_<GENDER>.npz (smplx subjects).
-        preset: quick (2-core CPU, minutes) or paper (the published sizes, GPU).
-        max_steps: stop after this many steps (default: the preset's).
-        device: cpu or cuda.
-        seed: random seed (sampling and initialisation).
-        resume: continue the run in OUT from its last checkpoint.
-        force: restart into a non-empty OUT.
-    """
-    from xavatar.train.trainer import train as run_training
-
-    s = run_training(data, out, mode=mode, body=body, body_model_dir=body_model_dir,
-                     preset=preset, max_steps=max_steps, device=device, seed=seed,
-                     resume=resume, force=force)  # fmt: skip
-    log.info(
-        "train: %d steps, %.1f s, median %.2f s/it, loss %.4f → %.4f, held-out accuracy %s",
-        s["steps"],
-        s["seconds"],
-        s["s_per_it"] or 0,
-        s["first_loss"] or 0,
-        s["last_loss"] or 0,
-        f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a",
-    )
-
-
-def baseline(
-    method: tyro.conf.Positional[Literal["smplx-d", "snarf"]],
-    data: Path,
-    out: Path,
-    body: Literal["anny", "smplx"] | None = None,
-    body_model_dir: Path | None = None,
-    preset: str = "quick",
-    max_steps: int | None = None,
-    device: str = "cpu",
-    seed: int = 0,
-    force: bool = False,
-) -> None:
-    """Fit a baseline of the paper's comparison; the run folder works with animate/evaluate.
-
-    smplx-d: the body model plus one mean rest-space offset per vertex, fitted to the train
-    scans (seconds).  snarf: the training pipeline with all-bone initialisation, no part-aware
-    sampling, body-only conditioning and no hand/face skinning supervision (as long as train).
-
-    Args:
-        method: smplx-d or snarf.
-        data: subject folder (train/ and test/ takes).
-        out: run folder (must be empty unless --force).
-        body: body model; default: the one the subject is registered with.
-        body_model_dir: folder with SMPLX_<GENDER>.npz (smplx subjects).
-        preset: snarf only: quick or paper.
-        max_steps: snarf only: stop after this many steps.
-        device: snarf only: cpu or cuda.
-        seed: snarf only: random seed.
-        force: overwrite a non-empty OUT.
-    """
-    if method == "smplx-d":
-        from xavatar.train.displacements import train_displacements
-
-        s = train_displacements(data, out, body=body, body_model_dir=body_model_dir, force=force)
-        log.info("baseline smplx-d: fitted in %.1f s, mean offset %.1f mm, written to %s",
-                 s["seconds"], s["mean_offset_mm"], out)  # fmt: skip
-        return
-    from xavatar.train.trainer import train as run_training
-
-    s = run_training(data, out, body=body, body_model_dir=body_model_dir, preset=preset,
-                     max_steps=max_steps, device=device, seed=seed, force=force,
-                     method="snarf")  # fmt: skip
-    log.info("baseline snarf: %d steps, %.1f s, median %.2f s/it, written to %s",
-             s["steps"], s["seconds"], s["s_per_it"] or 0, out)  # fmt: skip
-
-
 def animate(
     run: Path,
     motion: Path,
@@ -241,13 +147,9 @@ def animate(
 
     s = run_animation(run, motion, out, resolution=resolution, mode=mode, render=render,
                       video=video, every=every, device=device, force=force)  # fmt: skip
-    how = (
-        "smplx-d: posed body mesh"
-        if s["method"] == "smplx-d"
-        else (f"{mode} mode, resolution {resolution}")
-    )
-    log.info("animate: %d frames, %.2f s/frame (%s), written to %s", s["frames"],
-             s["seconds_per_frame"], how, out)  # fmt: skip
+    log.info("animate: %d frames of the %s run, %.2f s/frame (%s mode, resolution %d where it "
+             "applies), written to %s", s["frames"], s["method"], s["seconds_per_frame"], mode,
+             resolution, out)  # fmt: skip
 
 
 def evaluate(
@@ -280,30 +182,106 @@ def evaluate(
                  m[f"{part}/iou_bbox"])  # fmt: skip
 
 
-COMMANDS = {
-    "animate": animate,
-    "evaluate": evaluate,
-    "baseline": baseline,
-    "body": body,
-    "train": train,
-    "demo": demo,
-    "synth": synth,
-}
+def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
+    """``xavatar train`` / ``xavatar baseline NAME``: the command line is generated from the
+    method's fit-args dataclass, whose defaults are the chosen ``--preset`` (or, with
+    ``--resume``, the run's own config.json), so every config field can be overridden."""
+    import argparse
+
+    from xavatar.methods import get_method
+
+    method = get_method(method_name)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default=method.default_preset)
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--out")
+    known, _ = pre.parse_known_args(argv)
+    default = method.default_args(known.preset)
+    if known.resume and known.out:
+        default.config = _resumed_config(method, Path(known.out)) or default.config
+    args = tyro.cli(method.fit_args, default=default, args=argv, prog=prog,
+                    description=method.description)  # fmt: skip
+    summary = method.fit_from_args(args)
+    log.info("%s: %s, written to %s", prog, method.describe(summary), args.out)
+
+
+def _resumed_config(method, out: Path):
+    """The config a run folder was fitted with (None if it holds no readable run)."""
+    from xavatar.run import read_run_record
+
+    try:
+        record = read_run_record(out)
+    except XAvatarError:
+        return None  # the fit itself reports what is wrong with the folder
+    return method.config_from_dict(record.config) if record.method == method.name else None
+
+
+def _usage(commands: dict[str, str]) -> str:
+    width = max(map(len, commands))
+    lines = [f"  {name:<{width}}  {text}" for name, text in commands.items()]
+    return (
+        "usage: xavatar COMMAND [OPTIONS]\n\nAnimatable, textured, expressive human avatars.\n\n"
+        "commands:\n" + "\n".join(lines) + "\n\n`xavatar COMMAND --help` lists its options."
+    )
+
+
+FUNCTIONS = {"body": body, "synth": synth, "animate": animate, "evaluate": evaluate, "demo": demo}
+#: Methods reachable as ``xavatar baseline NAME``.
+BASELINES = ("snarf", "smplx-d")
+
+
+def _summary(fn) -> str:
+    return (fn.__doc__ or "").strip().splitlines()[0]
+
+
+def _dispatch(argv: list[str]) -> None:
+    commands = {
+        "body": _summary(body),
+        "synth": _summary(synth),
+        "train": "Learn an X-Avatar from a subject's posed scans (every preset field is a flag).",
+        "baseline": f"Fit a baseline of the paper's comparison ({', '.join(BASELINES)}).",
+        "animate": _summary(animate),
+        "evaluate": _summary(evaluate),
+        "demo": _summary(demo),
+    }
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage(commands))  # noqa: T201
+        if not argv:
+            raise SystemExit(2)
+        return
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "train":
+        _fit_command("xavatar", rest, "xavatar train")
+    elif cmd == "baseline":
+        if not rest or rest[0] in ("-h", "--help"):
+            from xavatar.methods import get_method
+
+            names = "\n".join(f"  {n:<8} {get_method(n).description}" for n in BASELINES)
+            print(f"usage: xavatar baseline {{{','.join(BASELINES)}}} [OPTIONS]\n\n{names}")  # noqa: T201
+            if not rest:
+                raise SystemExit(2)
+            return
+        if rest[0] not in BASELINES:
+            raise XAvatarError(f"unknown baseline {rest[0]!r}; choose from {', '.join(BASELINES)}")
+        _fit_command(rest[0], rest[1:], f"xavatar baseline {rest[0]}")
+    elif cmd in FUNCTIONS:
+        tyro.cli(FUNCTIONS[cmd], args=rest, prog=f"xavatar {cmd}")
+    else:
+        raise XAvatarError(f"unknown command {cmd!r}; choose from {', '.join(commands)}")
 
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
-        tyro.extras.subcommand_cli_from_dict(
-            COMMANDS, args=argv, prog="xavatar",
-            description="Animatable, textured, expressive human avatars.",
-        )  # fmt: skip
+        _dispatch(sys.argv[1:] if argv is None else list(argv))
     except XAvatarError as exc:
         print(f"xavatar: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
     except KeyboardInterrupt:
         print("xavatar: interrupted", file=sys.stderr)  # noqa: T201
         return 130
+    except SystemExit as exc:  # tyro / argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
     return 0
 
 

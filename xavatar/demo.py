@@ -1,7 +1,8 @@
 """``xavatar demo``: the whole product on the embedded default, no downloads.
 
-synthesise a subject → fit SMPLX+D → train X-Avatar → train SNARF → animate every method on the
-unseen test takes → evaluate → render frames side by side with the ground truth → report.
+synthesise a subject → fit every registered method (:data:`xavatar.methods.METHODS`: SMPLX+D,
+SNARF, X-Avatar) → animate each on the unseen test takes → evaluate → render frames side by side
+with the ground truth → report.
 
 Output folder::
 
@@ -38,8 +39,6 @@ OWNED = (
     "report.html",
     "results.json",
 )
-#: Display name → run folder name / method id.
-METHODS = {"SMPLX+D": "smplx-d", "SNARF": "snarf", "X-Avatar": "xavatar"}
 
 
 @dataclass
@@ -48,8 +47,9 @@ class DemoSettings:
 
     synth: SynthConfig = field(default_factory=SynthConfig)
     preset: str = "quick"
+    """Preset of every method that has one of this name (the others use their default)."""
     steps: int = 600
-    """Training steps of X-Avatar and of SNARF (the same for both)."""
+    """Training steps of the neural methods (X-Avatar and SNARF: the same for both)."""
     resolution: int = 256
     """Marching-cubes resolution of the animated meshes."""
     samples: int = 10_000
@@ -57,7 +57,8 @@ class DemoSettings:
     renders: int = 2
     """Test frames rendered side by side with the ground truth."""
     overrides: dict = field(default_factory=dict)
-    """Preset settings changed for both neural methods (e.g. {"points_per_frame": 500})."""
+    """Config fields changed for every method that has them, as dotted names (e.g.
+    {"train.points_per_frame": 500} for both neural methods)."""
 
 
 DEMO_PRESETS = {
@@ -69,11 +70,11 @@ DEMO_PRESETS = {
         SynthConfig(frames=16, test_frames=6, skirt=True),
         steps=135,
         resolution=128,
-        overrides={"points_per_frame": 1000, "rgb_start": 75},
+        overrides={"train.points_per_frame": 1000, "train.rgb_start": 75},
     ),
     # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
     "default": DemoSettings(
-        SynthConfig(skirt=True), steps=400, resolution=192, overrides={"rgb_start": 150}
+        SynthConfig(skirt=True), steps=400, resolution=192, overrides={"train.rgb_start": 150}
     ),
 }
 
@@ -94,6 +95,17 @@ def _prepare(out: Path, force: bool) -> None:
             elif p.exists():
                 p.unlink()
     out.mkdir(parents=True, exist_ok=True)
+
+
+def method_config(method, settings: DemoSettings):
+    """A method's config in the demo: its preset of the demo's name (or its default), the
+    demo's step count where it trains in steps, and the demo's overrides where they apply."""
+    from xavatar.methods import set_fields
+
+    config = method.config(settings.preset if settings.preset in method.presets else None)
+    steps = {"train.steps": settings.steps, "train.val_every": settings.steps}
+    set_fields(config, {**steps, **settings.overrides}, strict=False)
+    return config
 
 
 def _render_row(gt_take, frame: int, pred_files: dict[str, Path], path: Path) -> None:
@@ -129,15 +141,14 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     from xavatar.data.xhumans import Subject
     from xavatar.eval.evaluate import evaluate
     from xavatar.eval.report import claims, hardware, write_report
-    from xavatar.train.displacements import train_displacements
-    from xavatar.train.trainer import train
+    from xavatar.methods import METHODS
 
     settings = settings or DEMO_PRESETS["default"]
     out = Path(out)
     _prepare(out, force)
     (out / MARKER).write_text(json.dumps({"settings": asdict(settings)}, indent=1))
     t_start = time.perf_counter()
-    stages = 8
+    stages = 5 + len(METHODS)  # synth, one fit per method, animate, evaluate, render, report
     stage = iter(range(1, stages + 1))
 
     def announce(text: str) -> None:
@@ -156,49 +167,39 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     test_takes = subject.all_takes("test")
     n_test = sum(len(t.frames) for t in test_takes)
 
-    timings: dict[str, dict] = {name: {} for name in METHODS}
+    names = {key: m.display_name for key, m in METHODS.items()}
+    timings: dict[str, dict] = {name: {} for name in names.values()}
     runs = out / "runs"
-    announce("fitting SMPLX+D (body model + mean per-vertex offset)")
-    s = train_displacements(subject_dir, runs / "smplx-d")
-    timings["SMPLX+D"].update(train_seconds=s["seconds"])
-    for name in ("X-Avatar", "SNARF"):
-        announce(f"training {name} ({settings.steps} steps, preset {settings.preset})")
-        s = train(
-            subject_dir,
-            runs / METHODS[name],
-            preset=settings.preset,
-            max_steps=settings.steps,
-            method=METHODS[name],
-            overrides={"val_every": settings.steps, **settings.overrides},
-        )
-        timings[name].update(
-            train_steps=s["steps"],
-            train_s_per_it=s["s_per_it"],
-            train_seconds=s["seconds"],
-            val_accuracy=s["val_accuracy"],
-        )
+    for key, method in METHODS.items():
+        announce(f"fitting {method.display_name} ({method.description})")
+        s = method.fit(subject_dir, runs / key, method_config(method, settings))
+        t = timings[method.display_name]
+        t["train_seconds"] = s["seconds"]
+        if "steps" in s:  # trained in steps (the neural methods)
+            t.update(train_steps=s["steps"], train_s_per_it=s["s_per_it"],
+                     val_accuracy=s["val_accuracy"])  # fmt: skip
 
     announce(f"animating the {n_test} unseen test frames with every method")
     preds = out / "pred"
-    for name, method in METHODS.items():
+    for key, name in names.items():
         per_frame = []
         for take in test_takes:
             a = animate(
-                runs / method, take.path, preds / method / take.name, resolution=settings.resolution
+                runs / key, take.path, preds / key / take.name, resolution=settings.resolution
             )
             per_frame.append(a["seconds_per_frame"])
         timings[name]["animate_s_per_frame"] = float(np.mean(per_frame))
-        if method != "smplx-d":
+        if "train_steps" in timings[name]:  # an implicit surface: marching cubes
             timings[name]["resolution"] = settings.resolution
 
     announce("evaluating against the ground-truth scans")
     means = {}
-    for name, method in METHODS.items():
+    for key, name in names.items():
         r = evaluate(
-            preds / method,
+            preds / key,
             subject_dir,
             "test",
-            out / "metrics" / f"{method}.json",
+            out / "metrics" / f"{key}.json",
             samples=settings.samples,
         )
         means[name] = r["mean"]
@@ -213,10 +214,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
         picks = [(t, t.frames[i]) for i in sorted(set(idx.tolist()))]
     for take, frame in picks:
         k = take.frames.index(frame)
-        files = {
-            name: preds / method / take.name / f"{k:04d}_def.ply"
-            for name, method in METHODS.items()
-        }
+        files = {name: preds / key / take.name / f"{k:04d}_def.ply" for key, name in names.items()}
         rel = f"renders/{take.name}_{frame:05d}.png"
         _render_row(take, frame, files, out / rel)
         renders.append(rel)
@@ -230,7 +228,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
         "means": means,
         "timings": timings,
         "renders": renders,
-        "render_columns": ["ground truth", *METHODS],
+        "render_columns": ["ground truth", *names.values()],
         "hardware": hardware(),
         "total_seconds": time.perf_counter() - t_start,
     }

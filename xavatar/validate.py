@@ -33,3 +33,13 @@ def check_tensor(
         bad = int((~torch.isfinite(value)).sum())
         raise error(f"{name} contains {bad} NaN/inf value(s)")
     return value
+
+
+def check_device(name: str) -> torch.device:
+    """``"cpu"`` or ``"cuda"`` as a device, with a one-line error for anything else or for a
+    CUDA request on a machine without a GPU."""
+    if name not in ("cpu", "cuda"):
+        raise XAvatarError(f"unknown --device {name!r}; use cpu or cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise XAvatarError("--device cuda was asked for, but no CUDA GPU is available here")
+    return torch.device(name)

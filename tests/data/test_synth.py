@@ -12,6 +12,8 @@ from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import (
     Subject,
     colored_scan,
+    colored_scan_cache,
+    point_cloud_cache,
     read_atlas_pkl,
     read_scan_pkl,
     rgbd_point_cloud,
@@ -19,7 +21,8 @@ from xavatar.data.xhumans import (
 from xavatar.errors import XAvatarError
 
 
-def test_subject_loads_through_readers(tiny_subject, anny_body):
+def test_subject_loads_through_readers(tiny_subject, anny_body, tmp_path, monkeypatch):
+    monkeypatch.setenv("XAVATAR_CACHE_DIR", str(tmp_path))
     s = Subject.open(tiny_subject)
     assert s.body_model == "anny" and s.shape.shape == (6,)
     assert [t.name for t in s.takes["train"]] == ["Take1", "Take2"]
@@ -33,7 +36,8 @@ def test_subject_loads_through_readers(tiny_subject, anny_body):
     merged = trimesh.Trimesh(scan.vertices, scan.faces)  # merges UV-seam duplicates
     assert merged.is_watertight
     mesh = colored_scan(take, 1)
-    assert take.colored_ply(1).exists() and take.mesh_file(1).exists()
+    assert colored_scan_cache(take, 1).is_relative_to(tmp_path)  # cached outside the dataset
+    assert colored_scan_cache(take, 1).exists() and not take.colored_ply(1).exists()
     assert mesh.visual.vertex_colors.shape[0] == len(scan.vertices)
 
 
@@ -58,7 +62,8 @@ def test_clothing_is_not_the_body_and_deforms_with_pose(tiny_subject, anny_body)
     assert change[torso].max() > 0.004  # pose-dependent folds / hem, not a rigid offset
 
 
-def test_depth_backprojection_lies_on_the_scan(tiny_subject):
+def test_depth_backprojection_lies_on_the_scan(tiny_subject, tmp_path, monkeypatch):
+    monkeypatch.setenv("XAVATAR_CACHE_DIR", str(tmp_path))
     take = Subject.open(tiny_subject).takes["train"][0]
     points, colors, normals = rgbd_point_cloud(take, 2)
     scan = read_scan_pkl(take.mesh_file(2))
@@ -67,7 +72,8 @@ def test_depth_backprojection_lies_on_the_scan(tiny_subject):
     _, dist, _ = trimesh.proximity.closest_point(mesh, points[pick])
     assert len(points) > 1000
     assert np.percentile(dist, 95) <= 2e-3
-    assert (take.path / "pcl" / "pcl-f00002.ply").exists()
+    cache = point_cloud_cache(take, 2)
+    assert cache.is_relative_to(tmp_path) and cache.exists()  # cached outside the dataset
     again = rgbd_point_cloud(take, 2)
     assert np.allclose(again[0], points, atol=1e-6) and (again[1] == colors).all()
 
@@ -199,7 +205,8 @@ def test_skirt_bridges_the_legs(skirt_subjects, anny_body):
             assert inside == [True, False], (take.name, f)
 
 
-def test_skirt_is_deterministic_and_renders(skirt_subjects):
+def test_skirt_is_deterministic_and_renders(skirt_subjects, tmp_path, monkeypatch):
+    monkeypatch.setenv("XAVATAR_CACHE_DIR", str(tmp_path))
     skirt, again, _ = skirt_subjects
     for take, f in _all_frames(skirt):
         rel = take.mesh_file(f).relative_to(skirt)

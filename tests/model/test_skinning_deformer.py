@@ -10,7 +10,8 @@ from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP, PositionalEncoding
 from xavatar.model.skinning import HierarchicalSoftmax, MLPSkinningField, VoxelSkinningField
-from xavatar.train.init import BODY_ONLY_SPREAD, template_weight_fn
+from xavatar.train.init import template_weight_fn
+from xavatar.train.rig import BODY_ONLY_SPREAD, make_rig
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,11 @@ def test_body_only_initialisation_gives_rigid_hands(anny_body):
     fits = {}
     for body_only in (False, True):
         field = VoxelSkinningField(anny_body.parents, _part_boxes(anny_body, cfg))
-        field.fit_to(template_weight_fn(anny_body, body_only=body_only))
+        field.fit_to(
+            template_weight_fn(
+                anny_body, rig=make_rig(anny_body, "body_only" if body_only else "full")
+            )
+        )
         fits[body_only] = field(hand)
     spread = BODY_ONLY_SPREAD
     hand_mass = fits[True][:, group].sum(-1)  # < 1 near the wrist, where the forearm blends in
@@ -183,10 +188,10 @@ def test_geometric_init_is_a_sphere_and_pe_sizes():
 def test_support_distance_empties_canonical_space_far_from_the_body(anny_body):
     """However large the learned residual, canonical points beyond the support are empty;
     near the body the residual still decides."""
+    from xavatar.methods import get_method
     from xavatar.model.avatar import XAvatar
-    from xavatar.model.config import get_preset
 
-    cfg = get_preset("quick").model
+    cfg = get_method("xavatar").config("quick").model
     cfg.support_distance = 0.1
     avatar = XAvatar(cfg, anny_body)
     with torch.no_grad():

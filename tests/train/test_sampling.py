@@ -16,7 +16,7 @@ def test_counts_follow_the_official_split_and_the_uniform_override():
 
 
 def test_sampled_points_have_the_right_labels_and_box(tiny_subject, anny_body):
-    from xavatar.train.data import open_subject_body
+    from xavatar.data.subject_body import open_subject_body
 
     body = open_subject_body(Subject.open(tiny_subject), None, None)
     frame = load_frames(Subject.open(tiny_subject), "train", body)[0]

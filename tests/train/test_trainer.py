@@ -1,15 +1,19 @@
 import csv
+import json
 import os
 
+import numpy as np
 import pytest
 import torch
 
+from tests.conftest import small_config
 from xavatar.cli import main
 from xavatar.errors import XAvatarError
-from xavatar.train.trainer import load_run, train
+from xavatar.methods import get_method, load_run
+from xavatar.run import read_run_record
+from xavatar.train.trainer import fit_neural
 
-SMALL = {"points_per_frame": 600, "normal_points": 40, "color_points": 100, "val_points": 1500,
-         "log_every": 1, "rgb_start": 2}  # fmt: skip
+XAVATAR = get_method("xavatar")
 
 
 def _rows(path):
@@ -20,8 +24,7 @@ def _rows(path):
 @pytest.mark.slow
 def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject, tmp_path):
     out = tmp_path / "run"
-    s = train(tiny_subject, out, preset="quick", max_steps=60,
-              overrides={**SMALL, "val_every": 60})  # fmt: skip
+    s = XAVATAR.fit(tiny_subject, out, small_config(train__steps=60, train__val_every=60))
     rows = _rows(out / "log.csv")
     losses = [float(r["total"]) for r in rows]
     assert sum(losses[-8:]) / 8 < 0.8 * sum(losses[:8]) / 8
@@ -29,29 +32,64 @@ def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject,
     assert float(val[-1]["occupancy_accuracy"]) > float(val[0]["occupancy_accuracy"]) + 0.01
     assert s["s_per_it"] > 0 and float(rows[-1]["points_per_s"]) > 0
     assert rows[-1]["rgb"] != "nan"  # the colour loss switched on at rgb_start
-    avatar, body, spec, step = load_run(out)  # the run folder alone rebuilds the avatar
-    assert step == 60 and spec.body == "anny" and spec.method == "xavatar"
+    model, record = load_run(out)  # the run folder alone rebuilds the avatar
+    assert model.step == 60 and record.body.name == "anny" and record.method == "xavatar"
 
 
-def test_resume_continues_from_the_same_step(tiny_subject, tmp_path):
-    out = tmp_path / "run"
-    train(tiny_subject, out, preset="quick", max_steps=2, overrides={**SMALL, "val_every": 100})
-    first = load_run(out)[3]
-    s = train(tiny_subject, out, max_steps=4, resume=True)
-    assert first == 2 and s["start_step"] == 2 and load_run(out)[3] == 4
-    steps = [int(r["step"]) for r in _rows(out / "log.csv")]
-    assert steps == [0, 1, 2, 3]
+def test_resume_continues_exactly(tiny_subject, tmp_path):
+    """2×N steps with a resume in the middle log the same losses as 2N uninterrupted steps
+    (model, optimiser, torch and numpy RNG states are all in the checkpoint)."""
+    config = small_config(train__steps=4)
+    XAVATAR.fit(tiny_subject, tmp_path / "straight", config)
+    XAVATAR.fit(tiny_subject, tmp_path / "resumed", config, max_steps=2)
+    assert load_run(tmp_path / "resumed")[0].step == 2
+    s = XAVATAR.fit(None, tmp_path / "resumed", None, resume=True, max_steps=4)
+    assert s["start_step"] == 2 and load_run(tmp_path / "resumed")[0].step == 4
+    straight, resumed = (_rows(tmp_path / n / "log.csv") for n in ("straight", "resumed"))
+    assert [int(r["step"]) for r in resumed] == [0, 1, 2, 3]
+    for a, b in zip(straight, resumed, strict=True):
+        assert a["total"] == b["total"] and a["occ"] == b["occ"], (a, b)
+    assert read_run_record(tmp_path / "resumed").config["train"]["steps"] == 4
     with pytest.raises(XAvatarError, match="not empty"):
-        train(tiny_subject, out, max_steps=1)
+        XAVATAR.fit(tiny_subject, tmp_path / "resumed", config)
+
+
+def test_resume_refuses_conflicting_settings(tiny_subject, tmp_path):
+    out = tmp_path / "run"
+    XAVATAR.fit(tiny_subject, out, small_config(train__steps=1), seed=3)
+    other = small_config(train__steps=2, train__lambda_tv=0.5)
+    with pytest.raises(XAvatarError, match=r"other settings \(train.lambda_tv\)"):
+        XAVATAR.fit(None, out, other, resume=True)
+    with pytest.raises(XAvatarError, match="--seed 3"):
+        XAVATAR.fit(None, out, None, resume=True, seed=4)
+    with pytest.raises(XAvatarError, match="trained on"):
+        XAVATAR.fit(tmp_path, out, None, resume=True)
+    with pytest.raises(XAvatarError, match="is a xavatar run, not snarf"):
+        get_method("snarf").fit(None, out, None, resume=True)
 
 
 def test_training_is_deterministic_with_a_seed(tiny_subject, tmp_path):
     torch.manual_seed(123)  # the global RNG state before the call must not matter
     for name in ("a", "b"):
-        train(tiny_subject, tmp_path / name, preset="quick", max_steps=2, seed=5,
-              overrides={**SMALL, "val_every": 100})  # fmt: skip
+        XAVATAR.fit(tiny_subject, tmp_path / name, small_config(train__steps=2), seed=5)
     a, b = (_rows(tmp_path / n / "log.csv") for n in ("a", "b"))
     assert [r["total"] for r in a] == [r["total"] for r in b]
+    assert read_run_record(tmp_path / "a").seed == 5
+
+
+def test_config_json_holds_the_resolved_config(tiny_subject, tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(tiny_subject), "--out", str(out), "--max-steps", "1",
+                 "--train.points-per-frame", "300", "--train.val-every", "100",
+                 "--train.lambda-tv", "0.25", "--model.broyden-steps", "12",
+                 "--seed", "7"]) == 0  # fmt: skip
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["format"] == "xavatar-run/2" and meta["method"] == "xavatar" and meta["seed"] == 7
+    want = XAVATAR.config("quick")
+    assert meta["config"]["train"]["lambda_tv"] == 0.25 and meta["config"]["train"]["steps"] == 1
+    assert meta["config"]["model"]["broyden_steps"] == 12
+    assert meta["config"]["model"]["shape_width"] == want.model.shape_width  # preset default
+    assert meta["body"]["name"] == "anny" and len(meta["body"]["shape"]) > 0 and meta["version"]
 
 
 def test_ddp_single_process(tiny_subject, tmp_path, monkeypatch):
@@ -60,9 +98,22 @@ def test_ddp_single_process(tiny_subject, tmp_path, monkeypatch):
     monkeypatch.setenv("MASTER_PORT", str(29500 + os.getpid() % 1000))
     torch.distributed.init_process_group("gloo", rank=0, world_size=1)
     try:
-        s = train(tiny_subject, tmp_path / "ddp", preset="quick", max_steps=2,
-                  overrides={**SMALL, "val_every": 100})  # fmt: skip
+        s = XAVATAR.fit(tiny_subject, tmp_path / "ddp", small_config(train__steps=2))
         assert s["steps"] == 2 and (tmp_path / "ddp" / "checkpoints" / "last.pt").exists()
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_only_rank_zero_writes_the_run_folder(tiny_subject, tmp_path, monkeypatch):
+    """A rank-1 process of a DDP job trains but leaves the folder to rank 0."""
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(29600 + os.getpid() % 1000))
+    monkeypatch.setenv("RANK", "1")
+    # a one-process group in which this process calls itself rank 1 of the job
+    torch.distributed.init_process_group("gloo", rank=0, world_size=1)
+    try:
+        s = XAVATAR.fit(tiny_subject, tmp_path / "r1", small_config(train__steps=1))
+        assert s["steps"] == 1 and not (tmp_path / "r1").exists()
     finally:
         torch.distributed.destroy_process_group()
 
@@ -97,8 +148,6 @@ def test_bad_arguments_are_one_line_errors(tiny_subject, tmp_path, capsys):
 
 def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, smplx_body):
     """The X-Humans layout with SMPL-X registrations (the synthetic stand-in model)."""
-    import numpy as np
-
     from xavatar.data.params import params_from_dicts
     from xavatar.data.xhumans import SMPLX_KEYS, ScanMesh, write_params_pkl, write_scan_pkl
 
@@ -119,17 +168,16 @@ def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, 
     np.save(root / "mean_shape_smplx.npy", np.zeros(10, np.float32))
     (root / "gender.txt").write_text("neutral\n")
     (tmp_path / "SMPLX_NEUTRAL.npz").write_bytes((smplx_dir / "SMPLX_NEUTRAL.npz").read_bytes())
-    s = train(root, tmp_path / "run", body="smplx", body_model_dir=tmp_path, preset="quick",
-              max_steps=2, overrides={**SMALL, "val_every": 100})  # fmt: skip
+    s = XAVATAR.fit(root, tmp_path / "run", small_config(train__steps=2), body="smplx",
+                    body_model_dir=tmp_path)  # fmt: skip
     assert s["steps"] == 2 and np.isfinite(s["last_loss"])
-    avatar, body, spec, _ = load_run(tmp_path / "run")
-    assert body.name == "smplx" and spec.body_model_dir == str(tmp_path)
+    model, record = load_run(tmp_path / "run")
+    assert model.body.name == "smplx" and record.body.model_dir == str(tmp_path)
     # the SMPLX+D baseline on the same subject: scans are the bare body, so no offsets, and the
     # animated test frames reproduce the scans
     from xavatar.animate.animator import animate
-    from xavatar.train.displacements import train_displacements
 
-    d = train_displacements(root, tmp_path / "smplx-d", body_model_dir=tmp_path)
+    d = get_method("smplx-d").fit(root, tmp_path / "smplx-d", body_model_dir=tmp_path)
     assert d["mean_offset_mm"] < 0.1
     a = animate(tmp_path / "smplx-d", root / "test" / "Take1", tmp_path / "anim")
     assert a["frames"] == 2 and a["method"] == "smplx-d"
@@ -142,4 +190,4 @@ def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, 
         scan = read_scan_pkl(root / "test" / "Take1" / "meshes_pkl" / f"mesh-f{k + 1:05d}.pkl")
         assert np.abs(np.asarray(pred) - scan.vertices).max() < 1e-3
     with pytest.raises(XAvatarError, match="needs --body-model-dir"):
-        train(root, tmp_path / "run2", body="smplx", max_steps=1)
+        fit_neural(root, tmp_path / "run2", small_config(), "xavatar", body="smplx", max_steps=1)

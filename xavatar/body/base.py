@@ -275,46 +275,6 @@ class BodyModel(nn.Module, ABC):
             params = replace(params, shape=shape.reshape(1, -1))
         return self.forward(params)
 
-    def body_only_bone_map(self) -> list[int]:
-        """(J,) the bone each bone becomes in the body-only rig: bones below the head (jaw,
-        eyes) and below each wrist (fingers) map to the head / that wrist, all others to
-        themselves."""
-        hands = [self.bone_groups[g].tolist() for g in ("left_hand", "right_hand")]
-        # a hand group's root is its one bone whose parent lies outside the group
-        anchors = [self.bone_names.index("head")]
-        anchors += [i for g in hands for i in g if self.parents[i] not in g]
-        target = list(range(self.num_bones))
-        for j in range(self.num_bones):
-            k = j
-            while k >= 0 and k not in anchors:
-                k = self.parents[k]
-            if k >= 0:
-                target[j] = k
-        return target
-
-    def body_only_skinning_weights(self, spread: float = 0.0) -> Tensor:
-        """(V, J) skinning weights of the body-only rig (:meth:`body_only_bone_map`): finger
-        weights moved onto the wrists, jaw and eye weights onto the head, so hands and face move
-        rigidly, as with SMPL.  What a method without face and hand skinning supervision (the
-        SNARF baseline) may start from.
-
-        ``spread`` (in [0, 1)): share of each head / wrist weight then spread evenly over the
-        bones folded into it — no information on where fingers are, but not exactly zero
-        either, so that a learned field starting here can still grow finger and jaw weights."""
-        if not 0 <= spread < 1:
-            raise ValueError(f"spread must be in [0, 1), not {spread}")
-        target = self.body_only_bone_map()
-        w = self.skinning_weights
-        folded = torch.zeros_like(w)
-        folded.index_add_(1, torch.tensor(target, device=w.device), w)
-        if spread > 0:
-            for a in sorted({t for j, t in enumerate(target) if t != j}):
-                below = [j for j, t in enumerate(target) if t == a and j != a]
-                share = folded[:, a] * spread
-                folded[:, a] -= share
-                folded[:, below] += share[:, None] / len(below)
-        return folded
-
     def group_indices(self, group: str) -> Tensor:
         if group not in BONE_GROUP_NAMES:
             raise BodyModelError(f"unknown bone group {group!r}; choose from {BONE_GROUP_NAMES}")

@@ -3,7 +3,14 @@
 Shape letters used throughout xavatar: B batch (frames), N points, V mesh vertices,
 J bones, F faces, I initialisation candidates.  Transforms are homogeneous 4×4 matrices that
 act on column vectors: ``x' = T @ [x, 1]``.
+
+The one linear-blend-skinning kernel of xavatar lives here: :func:`blend_rows` (Σ_j w_j T_j as
+one flattened (J, 12) matmul), :func:`skin_points` and, for rows of different frames,
+:func:`per_frame` / :func:`blend_rows_per_frame`.  The body layer, the forward deformer and the
+voxel skinning field (whose pre-blend fast path interpolates this kernel's output) all use it.
 """
+
+from collections.abc import Callable
 
 import roma
 import torch
@@ -46,29 +53,66 @@ def apply_transform(transform: Tensor, points: Tensor) -> Tensor:
     return points @ transform[..., :3, :3].transpose(-1, -2) + transform[..., None, :3, 3]
 
 
-def blend_transforms(weights: Tensor, transforms: Tensor) -> Tensor:
-    """Per-point blended transforms Σ_j w_j T_j.
+def blend_rows(weights: Tensor, transforms: Tensor) -> Tensor:
+    """Blended rigid parts Σ_j w_j T_j[:3, :] — the skinning kernel, one flattened matmul.
 
-    weights (B, N, J) or (N, J), transforms (B, J, 4, 4) → (B, N, 4, 4).
+    weights (*S, N, J), or (N, J) shared by every frame; transforms (*S, J, 4, 4), S any batch
+    shape (also none) → (*S, N, 3, 4).  Memory is O(N·12) per frame, never O(N·J·16).
     """
-    if weights.ndim == 2:
-        weights = weights.unsqueeze(0)
-    return torch.einsum("bnj,bjxy->bnxy", weights, transforms)
+    return (weights @ transforms[..., :3, :].flatten(-2)).unflatten(-1, (3, 4))
+
+
+def skin_points(points: Tensor, blended: Tensor) -> Tensor:
+    """Apply blended transforms (..., 3, 4) to points (..., 3) → (..., 3) (shapes broadcast)."""
+    return (blended[..., :3] @ points.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+
+
+def per_frame(fn: Callable[[int, Tensor], Tensor], rows: Tensor, batch: Tensor) -> Tensor:
+    """Evaluate ``fn`` frame by frame on rows that belong to different frames.
+
+    rows (K, ...), batch (K,) frame index of each row; ``fn(b, rows_b (K_b, ...)) → (K_b, ...)``
+    is called once per frame present → (K, ...) in the rows' order.  Sorted frame indices (the
+    deformer's candidates: contiguous blocks) are split by counts without a copy; any other
+    order is stably sorted first and unsorted after, so each frame sees its rows in their
+    original order either way (no rows: one call ``fn(0, rows)``).  Differentiable through
+    ``fn``.
+    """
+    frames, counts = torch.unique_consecutive(batch, return_counts=True)
+    frames_l, counts_l = torch.stack([frames.to(counts.dtype), counts]).tolist()
+    if len(frames_l) <= 1:
+        return fn(frames_l[0] if frames_l else 0, rows)
+    if all(a < b for a, b in zip(frames_l, frames_l[1:], strict=False)):
+        return torch.cat([fn(b, r) for b, r in zip(frames_l, rows.split(counts_l), strict=True)])
+    order = torch.argsort(batch, stable=True)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(order.numel(), device=order.device)
+    return per_frame(fn, rows[order], batch[order])[inverse]
+
+
+def blend_rows_per_frame(weights: Tensor, transforms: Tensor, batch: Tensor) -> Tensor:
+    """:func:`blend_rows` for rows of different frames, grouped by frame so that no
+    (K, J, 12) tensor is built: weights (K, J), transforms (B, J, 4, 4), batch (K,) → (K, 3, 4).
+    """
+    return per_frame(lambda b, w: blend_rows(w, transforms[b]), weights, batch)
+
+
+def blend_transforms(weights: Tensor, transforms: Tensor) -> Tensor:
+    """Per-point blended homogeneous transforms Σ_j w_j T_j, all 16 entries (the reference
+    blend; :func:`blend_rows` is its top 3×4).
+
+    weights (*S, N, J) or (N, J), transforms (*S, J, 4, 4) → (*S, N, 4, 4); the callers'
+    (B, N, J) or (N, J) with (B, J, 4, 4) gives (B, N, 4, 4).
+    """
+    return (weights @ transforms.flatten(-2)).unflatten(-1, (4, 4))
 
 
 def linear_blend_skinning(points: Tensor, weights: Tensor, transforms: Tensor) -> Tensor:
     """Forward linear blend skinning x' = Σ_j w_j T_j x.
 
-    points (B, N, 3) or (N, 3); weights (B, N, J) or (N, J); transforms (B, J, 4, 4)
-    → (B, N, 3).  Memory is O(B·N·12), not O(B·N·J·16).
+    points (*S, N, 3) or (N, 3); weights (*S, N, J) or (N, J); transforms (*S, J, 4, 4)
+    → (*S, N, 3).  Memory is O(N·12) per frame, not O(N·J·16).
     """
-    if points.ndim == 2:
-        points = points.unsqueeze(0).expand(transforms.shape[0], -1, -1)
-    if weights.ndim == 2:
-        weights = weights.unsqueeze(0).expand(transforms.shape[0], -1, -1)
-    flat = transforms[..., :3, :].flatten(-2)  # (B, J, 12)
-    blended = torch.bmm(weights, flat).unflatten(-1, (3, 4))  # (B, N, 3, 4)
-    return (blended[..., :3] @ points.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+    return skin_points(points, blend_rows(weights, transforms))
 
 
 def forward_kinematics(local: Tensor, parents: list[int]) -> Tensor:

@@ -8,12 +8,16 @@ eyes_mouth → vertex indices); without it, labels are derived from the skinning
 
 Hand poses follow the X-Humans files: 45-D axis-angle relative to the SMPL-X hand mean
 (``flat_hand_mean=False``), so the canonical flat hand is ``-hands_mean``.
+
+Model and label files are read without running code (:mod:`xavatar.safeload`): ``.pkl`` files
+may hold only arrays, plain containers and scipy.sparse matrices, and the object arrays of an
+``.npz`` (e.g. ``joint2num``) are vetted the same way, because the ``smplx`` package re-reads the
+whole file with ``pickle`` / ``allow_pickle=True`` after our checks.
 """
 
 import contextlib
 import io
 import logging
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +27,7 @@ from torch import Tensor
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.body.parts import SMPLX_BONE_GROUPS, PartLabel
 from xavatar.errors import BodyModelError
+from xavatar.safeload import check_npz_pickles, load_pickle
 
 log = logging.getLogger(__name__)
 
@@ -70,16 +75,50 @@ def find_smplx_file(body_model_dir: str | Path | None, gender: str = "neutral") 
     raise BodyModelError(f"no SMPL-X model file in {root}: expected {names[0]} (or .pkl)")
 
 
-def load_smplx_arrays(path: Path) -> dict[str, np.ndarray]:
-    """Read and validate an SMPL-X model file; one-line errors for missing keys/bad shapes."""
+def _sparse_globals() -> dict[str, object]:
+    """The extra pickle globals of the official SMPL-X ``.pkl`` files: their J_regressor is a
+    scipy.sparse matrix (module paths of old and new scipy).  Protocol-0/1 pickles rebuild
+    class instances through ``copy_reg._reconstructor(cls, object, state)``, which only calls
+    ``object.__new__`` on an already admitted class."""
+    import copyreg
+
+    import scipy.sparse as sp
+
+    names = {
+        f"scipy.sparse.{module}.{cls}": getattr(sp, cls)
+        for cls in ("csc_matrix", "csr_matrix", "coo_matrix")
+        for module in (cls[:3], "_" + cls[:3])
+    }
+    return names | {"copy_reg._reconstructor": copyreg._reconstructor, "__builtin__.object": object}
+
+
+def _read_model_file(path: Path) -> dict:
+    """The arrays of an SMPL-X ``.pkl`` / ``.npz`` as a dict (only REQUIRED_ARRAYS of an .npz)."""
+    if path.suffix == ".pkl":
+        return load_pickle(path, error=BodyModelError, extra_allowed=_sparse_globals())
     try:
-        if path.suffix == ".pkl":
-            with open(path, "rb") as f:
-                raw = pickle.load(f, encoding="latin1")
-        else:
-            raw = dict(np.load(path, allow_pickle=True))
+        npz = np.load(path, allow_pickle=False)
     except Exception as exc:
         raise BodyModelError(f"{path} is not a readable SMPL-X model file ({exc})") from exc
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise BodyModelError(f"{path} is not an SMPL-X model file (no arrays inside)")
+    with npz:
+        # the official files hold object arrays we never use (joint2num, part2num): read only
+        # the needed keys, but vet every embedded pickle since smplx loads them all
+        check_npz_pickles(path, error=BodyModelError)
+        raw = {}
+        for key in REQUIRED_ARRAYS:
+            if key in npz.files:
+                try:
+                    raw[key] = npz[key]
+                except Exception as exc:
+                    raise BodyModelError(f"{path}: cannot read {key!r} ({exc})") from exc
+        return raw
+
+
+def load_smplx_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Read and validate an SMPL-X model file; one-line errors for missing keys/bad shapes."""
+    raw = _read_model_file(path)
     if not isinstance(raw, dict):
         raise BodyModelError(f"{path} is not an SMPL-X model file (no arrays inside)")
     arrays = {}
@@ -141,11 +180,7 @@ def labels_from_weights(weights: Tensor, canonical_vertices: Tensor, joints: Ten
 
 def load_label_file(path: Path, n_vertices: int) -> Tensor:
     """Read an X-Avatar ``*_vertex_labels.pkl`` into per-vertex labels (V,)."""
-    try:
-        with open(path, "rb") as f:
-            raw = pickle.load(f, encoding="latin1")
-    except Exception as exc:
-        raise BodyModelError(f"cannot read the part-label file {path} ({exc})") from exc
+    raw = load_pickle(path, error=BodyModelError)
     if not isinstance(raw, dict):
         raise BodyModelError(f"part-label file {path} must hold a dict of index lists")
     labels = torch.zeros(n_vertices, dtype=torch.long)

@@ -10,24 +10,41 @@
     SMPLX/mesh-fXXXXX_smplx.pkl (+ .ply)     SMPL-X registration
     ANNY/mesh-fXXXXX_anny.pkl (+ .ply)       Anny registration (ours)
     render/image/color_XXXXXX.png  render/depth/depth_XXXXXX.tiff  render/cameras.npz
-  derived, written beside the originals (never replacing them):
-    meshes_ply/mesh-fXXXXX.ply               scan with per-vertex colours baked from the atlas
-    pcl/pcl-fXXXXX.ply                       coloured point cloud with normals, from RGB-D
+    meshes_ply/mesh-fXXXXX.ply               optional: scan with baked colours, if shipped
 ```
 
 Every reader validates what it reads and raises :class:`DataError` with one line naming the
-file and the problem.
+file and the problem.  Pickles are read with :func:`xavatar.safeload.load_pickle`, which refuses
+any file that would run code.
+
+Derived data (scans with per-vertex colours baked from the atlas, coloured point clouds from
+RGB-D) is cached in the xavatar cache folder (``$XAVATAR_CACHE_DIR`` or ``~/.cache/xavatar``),
+never in the dataset: ``colored_scans/<key>.ply`` and ``rgbd_pcl/<key>.ply``, where ``<key>``
+is the SHA-1 of the source files' bytes and the cache format version.  A moved or renamed
+dataset therefore reuses its cache, and a changed source file gets a fresh entry.  A
+``meshes_ply/mesh-fXXXXX.ply`` that ships with the dataset (or a ``pcl/pcl-fXXXXX.ply`` an older
+xavatar wrote there) is read when it is newer than its sources.  ``XAVATAR_CACHE_IN_DATASET=1``
+restores the old placement: the caches are then written to exactly those dataset paths.
 """
 
+import hashlib
 import json
+import logging
+import os
 import pickle
 import re
+import uuid
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from xavatar.errors import DataError
+from xavatar.io import cache_dir
+from xavatar.safeload import load_pickle
+
+log = logging.getLogger(__name__)
 
 SPLITS = ("train", "test")
 SUBJECT_FORMAT = "xavatar-subject"
@@ -53,13 +70,8 @@ class ScanMesh:
 
 
 def _load_pickle(path: Path):
-    try:
-        with open(path, "rb") as f:
-            return pickle.load(f, encoding="latin1")
-    except FileNotFoundError:
-        raise DataError(f"missing file {path}") from None
-    except Exception as exc:
-        raise DataError(f"{path} is not a readable pickle ({type(exc).__name__}: {exc})") from exc
+    # data files may hold only arrays and plain containers: anything else could run code
+    return load_pickle(path, error=DataError)
 
 
 def _array(path: Path, data: dict, key: str, cols: int | None, dtype, rows: int | None = None):
@@ -246,7 +258,14 @@ class Take:
         return self.params_file(frame).with_suffix(".ply")
 
     def colored_ply(self, frame: int) -> Path:
+        """The in-dataset coloured scan: read if shipped, written only with
+        ``XAVATAR_CACHE_IN_DATASET=1`` (see :func:`colored_scan_cache`)."""
         return self.path / "meshes_ply" / f"mesh-f{frame:05d}.ply"
+
+    def point_cloud_ply(self, frame: int) -> Path:
+        """The in-dataset RGB-D point cloud, read if present, written only with
+        ``XAVATAR_CACHE_IN_DATASET=1`` (see :func:`point_cloud_cache`)."""
+        return self.path / "pcl" / f"pcl-f{frame:05d}.ply"
 
     def color_image(self, frame: int) -> Path:
         return self.path / "render" / "image" / f"color_{frame:06d}.png"
@@ -367,57 +386,148 @@ def _open_takes(split_dir: Path, split: str, params_dir: str) -> list[Take]:
     return takes
 
 
-# ---- derived data, cached beside the originals ----------------------------------------------
+# ---- derived data, cached outside the dataset -----------------------------------------------
+
+#: Bump when a cache file would hold something else for the same sources (colour baking,
+#: back-projection, PLY layout): entries of the old format are then never looked up again.
+CACHE_FORMAT_VERSION = 1
+#: Set to 1 to write the caches into the dataset (``meshes_ply/``, ``pcl/``) as before.
+CACHE_IN_DATASET_ENV = "XAVATAR_CACHE_IN_DATASET"
+
+
+def cache_in_dataset() -> bool:
+    """Whether the user opted in to caching derived files inside the dataset folder."""
+    return os.environ.get(CACHE_IN_DATASET_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _content_key(kind: str, sources: Iterable[Path], extra: str = "") -> str:
+    """SHA-1 of the cache format, ``kind``, ``extra`` and the bytes of every source file.
+
+    Names and places of the sources are left out on purpose: a moved or renamed dataset keeps
+    its cache, while any change to a file's content gives a new key.
+    """
+    h = hashlib.sha1(f"xavatar {kind} v{CACHE_FORMAT_VERSION} {extra}".encode())
+    for path in sources:
+        try:
+            with open(path, "rb") as f:
+                h.update(hashlib.file_digest(f, "sha1").digest())
+        except FileNotFoundError:
+            raise DataError(f"missing file {path}") from None
+    return h.hexdigest()
+
+
+def _is_fresh(path: Path, sources: Iterable[Path]) -> bool:
+    """``path`` exists and is not older than any existing source.
+
+    For the in-dataset files, which are named by frame rather than by content, so only their
+    modification times can tell that a source changed after them.
+    """
+    if not path.is_file():
+        return False
+    mtime = path.stat().st_mtime
+    return all(s.stat().st_mtime <= mtime for s in sources if s.exists())
+
+
+def _write_cache(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a uniquely named temp file in the same folder, then
+    ``os.replace``, so readers (or a parallel writer) never see half a file.  A cache that
+    cannot be written only costs a rebuild next time, so that is a warning, not an error."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        log.warning("could not write the cache file %s (%s)", path, exc.strerror or exc)
+
+
+def _colored_scan_sources(take: Take, frame: int) -> list[Path]:
+    return [take.mesh_file(frame), take.atlas_file(frame)]
+
+
+def colored_scan_cache(take: Take, frame: int) -> Path:
+    """Where :func:`colored_scan` caches ``frame``: ``<cache>/colored_scans/<sha1>.ply`` keyed by
+    the scan and atlas pkl bytes, or ``take.colored_ply(frame)`` with
+    ``XAVATAR_CACHE_IN_DATASET=1``."""
+    if cache_in_dataset():
+        return take.colored_ply(frame)
+    key = _content_key("colored-scan", _colored_scan_sources(take, frame))
+    return cache_dir() / "colored_scans" / f"{key}.ply"
+
+
+def _load_mesh_ply(path: Path):
+    """A cached trimesh, or None when the file is unreadable (it is then rebuilt)."""
+    import trimesh
+
+    try:
+        return trimesh.load(path, process=False)
+    except Exception:
+        return None
 
 
 def colored_scan(take: Take, frame: int):
-    """The scan of ``frame`` as a trimesh with per-vertex colours baked from its atlas.
+    """The scan of ``frame`` as a trimesh with per-vertex colours baked from its atlas
+    (``mesh.visual.vertex_colors``: (V, 4) uint8 RGBA, alpha 255).
 
-    Cached as ``meshes_ply/mesh-fXXXXX.ply`` next to ``meshes_pkl/`` (the original files are
-    never touched); a stale or unreadable cache file is rebuilt.
+    Reads a shipped ``meshes_ply/mesh-fXXXXX.ply`` newer than its sources, otherwise the cache
+    of :func:`colored_scan_cache`, and builds that cache when missing or unreadable.
     """
     import trimesh
 
-    ply = take.colored_ply(frame)
-    src = take.mesh_file(frame)
-    if ply.is_file() and ply.stat().st_mtime >= src.stat().st_mtime:
-        try:
-            return trimesh.load(ply, process=False)
-        except Exception:
-            pass  # rebuild below
+    sources = _colored_scan_sources(take, frame)
+    shipped = take.colored_ply(frame)
+    if _is_fresh(shipped, sources) and (mesh := _load_mesh_ply(shipped)) is not None:
+        return mesh
+    src, atlas = sources
+    if not atlas.is_file():
+        raise DataError(f"missing file {atlas} (the scan's texture atlas)")
+    cache = colored_scan_cache(take, frame)
+    if cache != shipped and cache.is_file() and (mesh := _load_mesh_ply(cache)) is not None:
+        return mesh
     scan = read_scan_pkl(src)
     if scan.uvs is None:
         raise DataError(f"{src}: no 'uvs' to bake colours from")
-    colors = take.scan_colors(frame, scan)
-    if colors is None:
-        raise DataError(f"missing file {take.atlas_file(frame)} (the scan's texture atlas)")
+    colors = take.scan_colors(frame, scan)  # not None: uvs and atlas are there
     mesh = trimesh.Trimesh(scan.vertices, scan.faces, vertex_normals=scan.normals,
                            vertex_colors=colors, process=False)  # fmt: skip
-    ply.parent.mkdir(exist_ok=True)
-    tmp = ply.with_suffix(".tmp.ply")
-    mesh.export(tmp)
-    tmp.replace(ply)
+    _write_cache(cache, mesh.export(file_type="ply"))
     return mesh
+
+
+def _point_cloud_sources(take: Take, frame: int) -> list[Path]:
+    return [take.cameras_file, take.depth_image(frame), take.color_image(frame)]
+
+
+def point_cloud_cache(take: Take, frame: int) -> Path:
+    """Where :func:`rgbd_point_cloud` caches ``frame``: ``<cache>/rgbd_pcl/<sha1>.ply`` keyed by
+    the cameras, depth and colour files and the frame's view index, or
+    ``take.point_cloud_ply(frame)`` with ``XAVATAR_CACHE_IN_DATASET=1``."""
+    if cache_in_dataset():
+        return take.point_cloud_ply(frame)
+    view = take.frames.index(frame)
+    key = _content_key("rgbd-pcl", _point_cloud_sources(take, frame), f"view {view}")
+    return cache_dir() / "rgbd_pcl" / f"{key}.ply"
 
 
 def rgbd_point_cloud(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Back-projected point cloud of ``frame``'s RGB-D render: points (N, 3), colours (N, 3)
-    uint8, normals (N, 3) facing the camera.  Cached as ``pcl/pcl-fXXXXX.ply``."""
-    import trimesh
+    uint8, normals (N, 3) facing the camera.
 
+    Reads an in-dataset ``pcl/pcl-fXXXXX.ply`` newer than its sources, otherwise the cache of
+    :func:`point_cloud_cache`, and builds that cache when missing or unreadable.
+    """
     from xavatar.render.backproject import backproject
     from xavatar.render.camera import Camera
 
-    cache = take.path / "pcl" / f"pcl-f{frame:05d}.ply"
-    if cache.is_file():
-        try:
-            pc = trimesh.load(cache, process=False)
-            normals = np.asarray(
-                pc.metadata["_ply_raw"]["vertex"]["data"][["nx", "ny", "nz"]].tolist()
-            )
-            return np.asarray(pc.vertices), np.asarray(pc.colors)[:, :3], normals
-        except Exception:
-            pass
+    sources = _point_cloud_sources(take, frame)
+    shipped = take.point_cloud_ply(frame)
+    if _is_fresh(shipped, sources) and (cloud := _read_point_ply(shipped)) is not None:
+        return cloud
+    cache = point_cloud_cache(take, frame)
+    if cache != shipped and cache.is_file() and (cloud := _read_point_ply(cache)) is not None:
+        return cloud
     k, ext = read_cameras(take.cameras_file)
     index = take.frames.index(frame)
     if index >= len(ext):
@@ -428,12 +538,24 @@ def rgbd_point_cloud(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray, np
         raise DataError(f"{take.color_image(frame)}: image {color.shape[:2]} ≠ depth {depth.shape}")
     cam = Camera(k, ext[index], depth.shape[1], depth.shape[0])
     points, colors, normals = backproject(depth, cam, color)
-    cache.parent.mkdir(exist_ok=True)
-    _write_point_ply(cache, points, colors, normals)
+    _write_cache(cache, _point_ply_bytes(points, colors, normals))
     return points, colors, normals
 
 
-def _write_point_ply(path: Path, points, colors, normals) -> None:
+def _read_point_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """points (N, 3), colours (N, 3) uint8 and normals (N, 3) of a cached point cloud, or None
+    when the file is unreadable (it is then rebuilt)."""
+    import trimesh
+
+    try:
+        pc = trimesh.load(path, process=False)
+        normals = np.asarray(pc.metadata["_ply_raw"]["vertex"]["data"][["nx", "ny", "nz"]].tolist())
+        return np.asarray(pc.vertices), np.asarray(pc.colors)[:, :3], normals
+    except Exception:
+        return None
+
+
+def _point_ply_bytes(points, colors, normals) -> bytes:
     """Binary PLY with x y z nx ny nz red green blue."""
     dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"),
              ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]  # fmt: skip
@@ -446,8 +568,4 @@ def _write_point_ply(path: Path, points, colors, normals) -> None:
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
     header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in dtype]
     header += ["end_header", ""]
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        f.write("\n".join(header).encode())
-        f.write(data.tobytes())
-    tmp.replace(path)
+    return "\n".join(header).encode() + data.tobytes()

@@ -51,7 +51,7 @@ def evaluate(
 ) -> dict:
     """Per-frame and mean metrics; writes ``json_path`` (means + per frame) and, beside it,
     ``<json>.npz`` with the per-frame arrays."""
-    from xavatar.train.data import open_subject_body
+    from xavatar.data.subject_body import open_subject_body
 
     pred = Path(pred)
     if not pred.is_dir():

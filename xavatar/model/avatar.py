@@ -46,6 +46,13 @@ class XAvatar(nn.Module):
         super().__init__()
         self.cfg = cfg
         cond_dim = body.condition_dim
+        # the condition the fields see: all of (θ_b, ψ), or θ_b only (expression part zeroed)
+        mask = torch.ones(cond_dim)
+        if cfg.condition == "pose":
+            mask[3 * body.n_body :] = 0
+        elif cfg.condition != "pose_expression":
+            raise ValueError(f"unknown condition {cfg.condition!r}")
+        self.register_buffer("cond_mask", mask, persistent=False)
         self.shape_net = ImplicitMLP(
             3, 1, cfg.shape_width, cfg.shape_depth, frequencies=cfg.frequencies, cond_dim=cond_dim,
             cond_embed=cfg.cond_embed, skip=cfg.shape_skip,
@@ -88,7 +95,9 @@ class XAvatar(nn.Module):
 
     # ---- canonical space -----------------------------------------------------------------
     def canonical_occupancy(self, xc: Tensor, cond: Tensor) -> Tensor:
-        """Occupancy logits at canonical points xc (B, …, 3) for conditions cond (B, C)."""
+        """Occupancy logits at canonical points xc (B, …, 3) for conditions cond (B, C)
+        (``BodyModel.condition``; the parts this avatar is not conditioned on are ignored)."""
+        cond = cond * self.cond_mask
         c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
         logit = self.shape_net(xc, c)[..., 0]
         return logit if self.prior is None else self.prior(logit, xc)
@@ -102,7 +111,7 @@ class XAvatar(nn.Module):
         skinning Jacobian (occupancy grows inward, so the outward normal is its negative)."""
         with torch.enable_grad():
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
-            c = cond[:, None, :]
+            c = (cond * self.cond_mask)[:, None, :]
             logit, embedded, feature = self.shape_net(x, c, return_features=True)
             if self.prior is not None:
                 logit = self.prior(logit[..., 0], x)[..., None]

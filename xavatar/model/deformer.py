@@ -7,6 +7,7 @@ Shapes: B frames, N points, I initial bones, J bones; M = B·N·I flattened cand
 import torch
 from torch import Tensor, nn
 
+from xavatar.body import lbs
 from xavatar.model.broyden import broyden
 
 
@@ -40,20 +41,11 @@ class ForwardDeformer(nn.Module):
         """Per-row blended 3×4 transforms: weights (K, J), tfs (B, J, 4, 4), batch (K,) → (K, 3, 4).
 
         Rows are grouped by frame so no (K, J, 4, 4) tensor is ever built."""
-        flat = tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
-        out = weights.new_empty(weights.shape[0], 12)
-        for b in torch.unique(batch).tolist():
-            rows = batch == b
-            out[rows] = weights[rows] @ flat[b]
-        return out.view(-1, 3, 4)
+        return lbs.blend_rows_per_frame(weights, tfs, batch)
 
     def forward_skinning(self, xc: Tensor, tfs: Tensor) -> Tensor:
         """Canonical points xc (B, N, 3) → deformed (B, N, 3) with the learned weights."""
-        w = self.weights(xc)  # (B, N, J)
-        blended = torch.einsum("bnj,bjk->bnk", w, tfs[:, :, :3, :].flatten(-2)).unflatten(
-            -1, (3, 4)
-        )
-        return (blended[..., :3] @ xc.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+        return lbs.skin_points(xc, lbs.blend_rows(self.weights(xc), tfs))
 
     @torch.no_grad()
     def search(self, xd: Tensor, tfs: Tensor, bones: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -87,8 +79,7 @@ class ForwardDeformer(nn.Module):
             xs, ts, bs = x0[sl], target[sl], batch[sl]
 
             def residual(x, rows, ts=ts, bs=bs):
-                m = blended(x, bs[rows])
-                return (m[:, :, :3] @ x.unsqueeze(-1)).squeeze(-1) + m[:, :, 3] - ts[rows]
+                return lbs.skin_points(x, blended(x, bs[rows])) - ts[rows]
 
             # initial inverse Jacobian: inverse of the blended rotation (ignores ∂w/∂x, as the
             # official evaluation mode; Broyden's updates correct it)

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from xavatar.body import lbs
 from xavatar.model.networks import ImplicitMLP
 
 #: Logit temperature of X-Avatar's skinning network (``soft_blend``).
@@ -232,17 +233,20 @@ class VoxelSkinningField(nn.Module):
         return out.reshape(*shape, -1)
 
     def pre_blend(self, tfs: Tensor) -> list[Tensor]:
-        """Per-voxel blended 3×4 transforms for frames tfs (B, J, 4, 4) → [(B, V_k, 12)]."""
-        flat = tfs[:, :, :3, :].flatten(-2)
-        return [torch.einsum("vj,bjc->bvc", w, flat) for w in self.voxel_weights()]
+        """Per-voxel blended 3×4 transforms for frames tfs (B, J, 4, 4) → [(B, V_k, 12)].
+
+        The voxel fast path: ``blended_at`` interpolates these 12 channels instead of J weights,
+        which equals ``lbs.blend_rows(self(x), tfs)`` (up to rounding) because interpolation is
+        linear."""
+        return [lbs.blend_rows(w, tfs).flatten(-2) for w in self.voxel_weights()]
 
     def blended_at(self, pre: list[Tensor], x: Tensor, batch: Tensor) -> Tensor:
         """Σ_j w_j(x) B_j (K, 3, 4) for rows x (K, 3) of frames ``batch`` (K,)."""
-        out = x.new_empty(x.shape[0], 12)
-        for b in torch.unique(batch).tolist():
-            rows = (batch == b).nonzero().squeeze(-1)
-            out[rows] = self.grids.interpolate([p[b] for p in pre], x[rows])
-        return out.view(-1, 3, 4)
+
+        def at(b: int, xb: Tensor) -> Tensor:
+            return self.grids.interpolate([p[b] for p in pre], xb)
+
+        return lbs.per_frame(at, x, batch).view(-1, 3, 4)
 
     @torch.no_grad()
     def fit_to(self, weight_fn) -> None:

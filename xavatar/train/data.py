@@ -6,7 +6,6 @@ the official code does.  Scan vertices get the part label of their nearest regis
 
 import logging
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -14,7 +13,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from xavatar.body import PartLabel, create_body_model
+from xavatar.body import PartLabel
 from xavatar.body.base import BodyModel
 from xavatar.data.params import read_take_params
 from xavatar.data.xhumans import Subject, read_scan_pkl
@@ -41,16 +40,6 @@ class Frame:
     scan_colors: np.ndarray  # (Vs, 3) float in [0, 1]
     registration: trimesh.Trimesh
     reg_labels: np.ndarray  # (V,) body part labels
-
-
-def open_subject_body(subject: Subject, body: str | None, body_model_dir: Path | None) -> BodyModel:
-    """The body model of a subject, with the subject's shape (and gender for SMPL-X)."""
-    name = body or subject.body_model
-    if name != subject.body_model:
-        raise DataError(f"{subject.root} is registered with {subject.body_model}, not {name}")
-    gender = subject.gender if subject.gender in ("male", "female") else "neutral"
-    kwargs = {"gender": gender} if name == "smplx" else {}
-    return create_body_model(name, body_model_dir, shape=torch.as_tensor(subject.shape), **kwargs)
 
 
 def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -> list[Frame]:

@@ -22,22 +22,17 @@ from xavatar.io import cache_dir
 from xavatar.model.avatar import XAvatar
 from xavatar.model.skinning import VoxelSkinningField
 from xavatar.train.losses import BodyPriors, joint_skinning_loss
+from xavatar.train.rig import Rig, make_rig
 
 log = logging.getLogger(__name__)
 INIT_VERSION = 1
-#: Share of each wrist / head weight that the body-only start (the SNARF baseline) spreads evenly
-#: over the finger / jaw / eye bones: a field fitted to exact zeros sits in saturated softmax
-#: logits that Adam cannot move within a CPU run (measured: finger weight 0.0002 after 135 steps),
-#: which would freeze the hands rather than leave them to be learned.
-BODY_ONLY_SPREAD = 0.02
 
 
-def template_weight_fn(body: BodyModel, k: int = 4, body_only: bool = False):
+def template_weight_fn(body: BodyModel, k: int = 4, rig: Rig | None = None):
     """Skinning weights anywhere in canonical space: inverse-distance blend of the k nearest
-    canonical body vertices' weights (``body_only``: of the body-only rig, rigid hands and
-    face, see :meth:`BodyModel.body_only_skinning_weights`)."""
+    canonical body vertices' weights (those of ``rig``; default the body model's own)."""
     v = body.canonical_vertices.detach()
-    w = body.body_only_skinning_weights(BODY_ONLY_SPREAD) if body_only else body.skinning_weights
+    w = (rig or make_rig(body)).skinning_weights
 
     def fn(x: torch.Tensor) -> torch.Tensor:
         out = []
@@ -50,24 +45,29 @@ def template_weight_fn(body: BodyModel, k: int = 4, body_only: bool = False):
     return fn
 
 
-def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, body_only: bool) -> str:
+def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, rig: Rig) -> str:
+    model = asdict(avatar.cfg)
+    # pre-training sees the zero condition, so what the fields are conditioned on does not
+    # change the start (and earlier caches keep their keys)
+    model.pop("condition")
     spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
-            "model": asdict(avatar.cfg), "steps": steps, "version": INIT_VERSION}  # fmt: skip
-    if body_only:
-        spec["skinning"] = f"body-only/2 spread {BODY_ONLY_SPREAD}"  # /2: no folded joints
+            "model": model, "steps": steps, "version": INIT_VERSION}  # fmt: skip
+    if rig.cache_tag():
+        spec["skinning"] = rig.cache_tag()
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cache=None,
-               body_only_skinning: bool = False) -> dict:  # fmt: skip
+               rig: Rig | None = None) -> dict:  # fmt: skip
     """Pre-train ``avatar``'s geometry and skinning on the canonical body (or load the cache).
 
-    ``body_only_skinning``: the skinning targets are those of the body-only rig (rigid hands and
-    face) — the SNARF baseline, which has no face or hand skinning supervision.
+    ``rig``: the skinning targets (default: the body model's own; the body-only rig gives rigid
+    hands and face — the SNARF baseline, which has no face or hand skinning supervision).
 
     Returns {"cached": bool, "seconds": float, "accuracy": canonical occupancy accuracy}."""
+    rig = rig or make_rig(body)
     folder = (cache or cache_dir()) / "init"
-    path = folder / f"{_cache_key(body, avatar, steps, body_only_skinning)}.pt"
+    path = folder / f"{_cache_key(body, avatar, steps, rig)}.pt"
     if path.exists():
         state = torch.load(path, map_location="cpu", weights_only=True)
         avatar.shape_net.load_state_dict(state["shape_net"])
@@ -75,7 +75,7 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
         return {"cached": True, "seconds": 0.0, "accuracy": state["accuracy"]}
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    weight_fn = template_weight_fn(body, body_only=body_only_skinning)
+    weight_fn = template_weight_fn(body, rig=rig)
     field = avatar.deformer.skinning
     if isinstance(field, VoxelSkinningField):
         field.fit_to(weight_fn)
@@ -84,7 +84,7 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
     )
     v = np.asarray(mesh.vertices)
     lo, hi = avatar.bbox_min.numpy(), avatar.bbox_max.numpy()
-    priors = BodyPriors(body, body_only=body_only_skinning)
+    priors = BodyPriors(body, rig=rig)
     params = [p for p in avatar.shape_net.parameters()]
     if not isinstance(field, VoxelSkinningField):
         params += list(field.parameters())

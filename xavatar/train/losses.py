@@ -6,15 +6,16 @@ from torch.nn import functional as F
 
 from xavatar.body.base import BodyModel
 from xavatar.body.parts import PartLabel
+from xavatar.train.rig import Rig
 
 
 class BodyPriors:
     """Canonical-space samples from the body model that the skinning/bone losses use."""
 
-    def __init__(self, body: BodyModel, points_per_bone: int = 5, body_only: bool = False) -> None:
-        """``body_only``: the joint targets leave out the joints of finger, jaw and eye bones
-        (those the body-only rig folds away) — the SNARF baseline's bone bootstrap has no hand
-        or face joints, as SNARF on SMPL has none."""
+    def __init__(self, body: BodyModel, points_per_bone: int = 5, rig: Rig | None = None) -> None:
+        """``rig``: the joint targets are those of its kept bones — the body-only rig leaves out
+        the joints of finger, jaw and eye bones (the SNARF baseline's bone bootstrap has no hand
+        or face joints, as SNARF on SMPL has none).  Default: every bone."""
         j = body.canonical_joints.detach()
         parents = body.parents
         # bones as parent → child segments longer than 5 mm (Anny has coincident heads)
@@ -28,10 +29,7 @@ class BodyPriors:
         for c in range(1, n):
             target[c - 1, c] += 0.5
             target[c - 1, parents[c]] += 0.5
-        keep = torch.arange(1, n)
-        if body_only:
-            folded = body.body_only_bone_map()
-            keep = torch.tensor([c for c in range(1, n) if folded[c] == c])
+        keep = torch.tensor(rig.kept_bones) if rig is not None else torch.arange(1, n)
         self.joints = j[keep]
         self.joint_targets = target[keep - 1]
         labels = body.part_labels

@@ -1,16 +1,15 @@
-"""Training an avatar from posed scans (``xavatar train --mode scan``).
+"""Fitting a neural avatar (X-Avatar, and SNARF as a configuration of it) from posed scans.
 
-A run directory holds everything ``animate`` needs to rebuild the avatar:
+The run folder (:mod:`xavatar.run`) holds ``config.json`` and ``checkpoints/last.pt``; this
+module adds::
 
-```
-RUN/config.json        preset (model + train config), subject, body model, options
-RUN/checkpoints/       last.pt (+ step_XXXXXX.pt): model, optimiser, step, RNG state
-RUN/log.csv            step, losses, seconds/iteration, points/second
-RUN/val.csv            step, held-out occupancy accuracy
-```
+    RUN/log.csv            step, losses, seconds/iteration, points/second
+    RUN/val.csv            step, held-out occupancy accuracy
+    RUN/tensorboard/       the same scalars, when the ``tensorboard`` package is installed
 
 Multi-GPU: launch with ``torchrun --nproc-per-node K -m xavatar.cli train ...``; each process
-trains on its own frames and PyTorch DDP averages the gradients (rank 0 writes the run folder).
+samples its own frames and PyTorch DDP averages the gradients.  Only rank 0 touches the run
+folder (checks, config, logs, checkpoints).
 """
 
 import csv
@@ -18,7 +17,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,43 +26,40 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from xavatar.body.base import BodyModel
+from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
-from xavatar.io import require_empty_dir
 from xavatar.model.avatar import XAvatar
-from xavatar.model.config import Preset, get_preset
+from xavatar.run import (
+    BodySpec,
+    RunRecord,
+    build_body,
+    load_checkpoint,
+    prepare_run_dir,
+    read_run_record,
+    save_checkpoint,
+    write_run_record,
+)
 from xavatar.train import losses as L
-from xavatar.train.data import Frame, load_frames, open_subject_body, sample_batch
+from xavatar.train.config import NeuralConfig, TrainConfig
+from xavatar.train.data import Frame, PointBatch, load_frames, sample_batch
 from xavatar.train.init import initialise
+from xavatar.train.rig import make_rig
+from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
-RUN_FORMAT = "xavatar-run/1"
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
 LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv")
-
-
-@dataclass
-class RunSpec:
-    """What a run was trained on; saved as config.json."""
-
-    subject: str
-    mode: str
-    body: str
-    body_model_dir: str | None
-    preset: dict
-    method: str = "xavatar"
-    shape: list | None = None
-    gender: str = "neutral"
 
 
 class TrainStep(nn.Module):
     """Computes the training losses of one batch (a module so that DDP can wrap it)."""
 
-    def __init__(self, avatar: XAvatar, priors: L.BodyPriors, preset: Preset) -> None:
+    def __init__(self, avatar: XAvatar, priors: L.BodyPriors, cfg: TrainConfig) -> None:
         super().__init__()
-        self.avatar, self.priors, self.cfg = avatar, priors, preset.train
+        self.avatar, self.priors, self.cfg = avatar, priors, cfg
 
-    def forward(self, batch, cond: Tensor, tfs: Tensor, step: int) -> dict[str, Tensor]:
+    def forward(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int) -> dict[str, Tensor]:
         c = self.cfg
         a = self.avatar
         if hasattr(a.deformer.skinning, "clear_cache"):
@@ -83,8 +79,9 @@ class TrainStep(nn.Module):
             # surface points: find their canonical correspondences (full init set), then
             # normals (face slice) and colours
             surf = a.query(batch.surface, cond, tfs, None, differentiable=True)
-            normals, rgb = a.normals_and_color(surf["xc"], cond, tfs, color=use_rgb,
-                                               create_graph=True)  # fmt: skip
+            normals, rgb = a.normals_and_color(
+                surf["xc"], cond, tfs, color=use_rgb, create_graph=True
+            )
             ok = surf["converged"]
             k = batch.normal_count
             if c.lambda_normal > 0 and ok[:, :k].any():
@@ -94,14 +91,6 @@ class TrainStep(nn.Module):
                 terms["rgb"] = (rgb - batch.surface_colors).abs().sum(-1)[ok].mean()
         terms["total"] = sum(getattr(c, f"lambda_{k}") * v for k, v in terms.items())
         return terms
-
-
-def _device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise XAvatarError("--device cuda was asked for, but no CUDA GPU is available here")
-    if name not in ("cpu", "cuda"):
-        raise XAvatarError(f"unknown --device {name!r}; use cpu or cuda")
-    return torch.device(name)
 
 
 def occupancy_accuracy(avatar: XAvatar, frames: list[Frame], points: int, rng, device) -> float:
@@ -123,223 +112,256 @@ def occupancy_accuracy(avatar: XAvatar, frames: list[Frame], points: int, rng, d
     return correct / total
 
 
-def _prepare_run_dir(out: Path, resume: bool, force: bool) -> None:
-    if resume:
-        if not (out / "checkpoints" / "last.pt").exists():
-            raise XAvatarError(f"--resume: {out} has no checkpoints/last.pt to resume from")
-        return
-    require_empty_dir(out, force, "pass --resume to continue it or --force to restart")
+def _rng_state(rng: np.random.Generator) -> str:
+    # JSON, not a pickled dict: checkpoints load with weights_only=True
+    return json.dumps(rng.bit_generator.state)
 
 
-def build_body(spec: RunSpec) -> BodyModel:
-    """The body model (with the subject's shape) a run was trained with — no subject needed."""
-    from xavatar.body import create_body_model
-
-    body_dir = Path(spec.body_model_dir) if spec.body_model_dir else None
-    kwargs = {"gender": spec.gender} if spec.body == "smplx" else {}
-    shape = torch.tensor(spec.shape) if spec.shape is not None else None
-    return create_body_model(spec.body, body_dir, shape=shape, **kwargs)
+def _set_rng_state(rng: np.random.Generator, state: str) -> None:
+    rng.bit_generator.state = json.loads(state)
 
 
-def build_avatar(spec: RunSpec) -> tuple[XAvatar, BodyModel]:
-    """The avatar (untrained) and body model described by a run spec — no subject needed."""
-    body = build_body(spec)
-    return XAvatar(Preset.from_dict(spec.preset).model, body), body
+class RunLogger:
+    """log.csv / val.csv (and TensorBoard scalars when the package is installed); a no-op on
+    ranks other than 0."""
+
+    def __init__(self, out: Path, append: bool, enabled: bool, tensorboard: bool) -> None:
+        self.enabled = enabled
+        self.tb = None
+        if not enabled:
+            return
+        log_path, val_path = out / "log.csv", out / "val.csv"
+        fresh = not append or not log_path.exists()
+        self._log = open(log_path, "w" if fresh else "a", newline="")
+        self._val = open(val_path, "w" if fresh else "a", newline="")
+        self.log_rows, self.val_rows = csv.writer(self._log), csv.writer(self._val)
+        if fresh:
+            self.log_rows.writerow(["step", "total", *LOSS_TERMS, "s_per_it", "points_per_s"])
+            self.val_rows.writerow(["step", "occupancy_accuracy"])
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # optional: CSV logs are always written
+                log.debug("tensorboard is not installed; writing CSV logs only")
+            else:
+                self.tb = SummaryWriter(str(out / "tensorboard"))
+
+    def losses(self, step: int, values: dict[str, float], dt: float, n_points: int) -> None:
+        if not self.enabled:
+            return
+        row = [f"{values.get(k, float('nan')):.6f}" for k in ("total", *LOSS_TERMS)]
+        self.log_rows.writerow([step, *row, f"{dt:.4f}", f"{n_points / dt:.1f}"])
+        self._log.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                self.tb.add_scalar(f"loss/{k}", v, step)
+            self.tb.add_scalar("perf/s_per_it", dt, step)
+
+    def validation(self, step: int, accuracy: float) -> None:
+        if not self.enabled:
+            return
+        self.val_rows.writerow([step, f"{accuracy:.5f}"])
+        self._val.flush()
+        if self.tb is not None:
+            self.tb.add_scalar("val/occupancy_accuracy", accuracy, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self._log.close()
+            self._val.close()
+            if self.tb is not None:
+                self.tb.close()
 
 
-def method_condition(method: str, body: BodyModel, cond: Tensor) -> Tensor:
-    """The fields' condition (..., C) as a method sees it: SNARF is body-pose only (the
-    expression part is zeroed), X-Avatar sees body pose and expression."""
-    if method != "snarf":
-        return cond
-    cond = cond.clone()
-    cond[..., 3 * body.n_body :] = 0
-    return cond
+class Trainer:
+    """One neural fit: ``setup`` (fresh or ``resume``), then ``fit`` runs ``step`` /
+    ``validate`` / ``save`` to the configured number of steps.
 
-
-def train(
-    data: str | Path,
-    out: str | Path,
-    mode: str = "scan",
-    body: str | None = None,
-    body_model_dir: str | Path | None = None,
-    preset: str = "quick",
-    max_steps: int | None = None,
-    device: str = "cpu",
-    seed: int = 0,
-    resume: bool = False,
-    force: bool = False,
-    method: str = "xavatar",
-    overrides: dict | None = None,
-) -> dict:
-    """Train an avatar; returns a summary (steps, seconds, s/it, validation accuracy).
-
-    ``method``: "xavatar", or "snarf" — the SNARF baseline through the same pipeline: all-bone
-    initialisation, no part-aware sampling, body-only conditioning, and no face or hand skinning
-    supervision (no surface skinning loss, no joint targets at finger/jaw/eye joints; its
-    skinning starts from the body-only rig, whose hands and face are rigid, and must learn
-    fingers and jaw from occupancy alone).
+    record: what lands in config.json (its ``config`` is ``asdict(config)``); rank: this
+    process's DDP rank (0 without DDP).
     """
-    if method not in ("xavatar", "snarf"):
-        raise XAvatarError(f"unknown method {method!r}; use xavatar or snarf")
-    if mode != "scan":
-        raise XAvatarError(
-            "--mode rgbd is not implemented yet (training from RGB-D is a later issue)"
-        )
-    dev = _device(device)
-    out = Path(out)
-    data = Path(data)
-    _prepare_run_dir(out, resume, force)
-    if resume:
-        spec = RunSpec(**json.loads((out / "config.json").read_text())["run"])
-    else:
-        p = get_preset(preset)
-        for k, v in (overrides or {}).items():
-            target = p.train if hasattr(p.train, k) else p.model
-            if not hasattr(target, k):
-                raise XAvatarError(f"unknown setting {k!r}")
-            setattr(target, k, v)
-        if method == "snarf":  # the baseline: no part-aware sampling/init, body-only conditioning
-            p.train.part_aware = False
-            p.train.lambda_surface = 0.0
-        subject = Subject.open(data)
-        body_model = open_subject_body(
-            subject, body, Path(body_model_dir) if body_model_dir else None
-        )
-        gender = subject.gender if subject.gender in ("male", "female") else "neutral"
-        spec = RunSpec(str(data.resolve()), mode, body_model.name,
-                       str(body_model_dir) if body_model_dir else None, p.to_dict(), method,
-                       [float(x) for x in subject.shape], gender)  # fmt: skip
-    torch.manual_seed(seed)  # network initialisation is part of the seeded run
-    avatar, body_model = build_avatar(spec)
-    subject = Subject.open(spec.subject)
-    preset_obj = Preset.from_dict(spec.preset)
-    cfg = preset_obj.train
-    # SNARF has no face or hand skinning supervision: body-only skinning start and joint targets
-    body_only = spec.method == "snarf"
-    steps = max_steps if max_steps is not None else cfg.steps
-    if steps < 0:
-        raise XAvatarError("--max-steps must be ≥ 0")
 
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1 or torch.distributed.is_initialized()
-    rank = int(os.environ.get("RANK", "0"))
-    torch.manual_seed(seed + rank)
-    rng = np.random.default_rng(seed + rank)
-    log.info("loading %s frames of %s", "train", subject.root)
-    frames = load_frames(subject, "train", body_model)
-    val_frames = (
-        load_frames(subject, "test", body_model, every=4) if "test" in subject.takes else []
-    )
-    for f in frames + val_frames:
-        f.cond = method_condition(spec.method, body_model, f.cond)
+    def __init__(
+        self,
+        out: Path,
+        record: RunRecord,
+        config: NeuralConfig,
+        device: str,
+        resume: bool = False,
+        rank: int = 0,
+        distributed: bool = False,
+    ) -> None:
+        self.out, self.record, self.config, self.resumed = Path(out), record, config, resume
+        self.cfg = config.train
+        self.device = check_device(device)
+        self.rank, self.distributed = rank, distributed
+        self.is_main = rank == 0
+        self.start_step = 0
+        self.init_info = {"cached": True, "seconds": 0.0}
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "checkpoints").mkdir(exist_ok=True)
-    start_step = 0
-    init_info = {"cached": True, "seconds": 0.0}
-    opt_state = None
-    if resume:
-        ckpt = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
-        avatar.load_state_dict(ckpt["model"])
-        opt_state = ckpt["optimizer"]
-        start_step = ckpt["step"]
-        rng = np.random.default_rng(seed + rank + start_step)
-        torch.set_rng_state(ckpt["torch_rng"])
-    else:
-        init_info = initialise(
-            avatar, body_model, cfg.init_steps, seed, body_only_skinning=body_only
+    # ---- setup ---------------------------------------------------------------------------
+    def setup(self, body: BodyModel, subject: Subject) -> None:
+        seed = self.record.seed
+        torch.manual_seed(seed)  # network initialisation is part of the seeded run
+        self.body = body
+        self.avatar = XAvatar(self.config.model, body)
+        torch.manual_seed(seed + self.rank)
+        self.rng = np.random.default_rng(seed + self.rank)
+        self.val_rng = np.random.default_rng(1234)
+        log.info("loading the train frames of %s", subject.root)
+        self.frames = load_frames(subject, "train", body)
+        self.val_frames = (
+            load_frames(subject, "test", body, every=4) if "test" in subject.takes else []
         )
-        log.info("initialisation: %s (%.1f s)", "cached" if init_info["cached"] else "pre-trained",
-                 init_info["seconds"])  # fmt: skip
-        (out / "config.json").write_text(
-            json.dumps({"format": RUN_FORMAT, "run": asdict(spec)}, indent=1)
+        rig = make_rig(body, self.cfg.rig)
+        opt_state = None
+        if self.resumed:
+            opt_state = self.resume()
+        else:
+            self.init_info = initialise(self.avatar, body, self.cfg.init_steps, seed, rig=rig)
+            log.info(
+                "initialisation: %s (%.1f s)",
+                "cached" if self.init_info["cached"] else "pre-trained",
+                self.init_info["seconds"],
+            )
+            if self.is_main:
+                self.out.mkdir(parents=True, exist_ok=True)
+                write_run_record(self.out, self.record)
+        self.avatar.to(self.device)
+        priors = L.BodyPriors(body, rig=rig).to(self.device)
+        self.step_module: nn.Module = TrainStep(self.avatar, priors, self.cfg)
+        if self.distributed:
+            if not torch.distributed.is_initialized():
+                backend = "nccl" if self.device.type == "cuda" else "gloo"
+                torch.distributed.init_process_group(backend)
+            self.step_module = nn.parallel.DistributedDataParallel(
+                self.step_module, find_unused_parameters=True
+            )
+        self.opt = torch.optim.Adam(self.avatar.parameters(), lr=self.cfg.lr)
+        if opt_state is not None:
+            self.opt.load_state_dict(opt_state)
+
+    def resume(self) -> dict:
+        """Model, step and RNG states from the last checkpoint; returns the optimiser state."""
+        ckpt = load_checkpoint(self.out)
+        try:
+            self.avatar.load_state_dict(ckpt["model"])
+            self.start_step = int(ckpt["step"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            _set_rng_state(self.rng, ckpt["numpy_rng"])
+            _set_rng_state(self.val_rng, ckpt["val_rng"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise XAvatarError(
+                f"{self.out}: the checkpoint does not match this run ({type(exc).__name__})"
+            ) from exc
+        return ckpt["optimizer"]
+
+    # ---- one iteration -------------------------------------------------------------------
+    def step(self, step: int) -> tuple[dict[str, float], int]:
+        """One optimiser step; returns the loss values and the number of points used."""
+        c = self.cfg
+        pick = self.rng.choice(
+            len(self.frames), c.frames_per_batch, replace=len(self.frames) < c.frames_per_batch
         )
-    avatar.to(dev)
-    priors = L.BodyPriors(body_model, body_only=body_only).to(dev)
-    step_module: nn.Module = TrainStep(avatar, priors, preset_obj)
-    if distributed:
-        if not torch.distributed.is_initialized():
-            torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-        step_module = nn.parallel.DistributedDataParallel(step_module, find_unused_parameters=True)
-    opt = torch.optim.Adam(avatar.parameters(), lr=cfg.lr)
-    if opt_state is not None:
-        opt.load_state_dict(opt_state)
-    log_path, val_path = out / "log.csv", out / "val.csv"
-    new_log = not log_path.exists() or not resume
-    log_file = open(log_path, "w" if new_log else "a", newline="")
-    writer = csv.writer(log_file)
-    if new_log:
-        writer.writerow(["step", "total", *LOSS_TERMS, "s_per_it", "points_per_s"])
-    val_log = open(val_path, "w" if new_log else "a", newline="")
-    val_writer = csv.writer(val_log)
-    if new_log:
-        val_writer.writerow(["step", "occupancy_accuracy"])
-    is_main = rank == 0
-    val_rng = np.random.default_rng(1234)
-    history = []
-    t_start = time.perf_counter()
-    bar = tqdm(range(start_step, steps), desc="train", unit="it", disable=None if is_main else True,
-               initial=start_step, total=steps)  # fmt: skip
-    val_acc = None
-    if is_main and val_frames and start_step == 0:
-        val_acc = occupancy_accuracy(avatar, val_frames, cfg.val_points, val_rng, dev)
-        val_writer.writerow([0, f"{val_acc:.5f}"])
-        log.info("held-out occupancy accuracy at step 0: %.4f", val_acc)
-    first_loss = None
-    for step in bar:
-        t0 = time.perf_counter()
-        pick = rng.choice(
-            len(frames), cfg.frames_per_batch, replace=len(frames) < cfg.frames_per_batch
+        fs = [self.frames[i] for i in pick]
+        batch = sample_batch(
+            fs,
+            c.points_per_frame,
+            c.sigma,
+            self.rng,
+            c.part_aware,
+            c.normal_points,
+            c.color_points,
+            c.uniform_fraction,
+            c.uniform_pad,
         )
-        fs = [frames[i] for i in pick]
-        batch = sample_batch(fs, cfg.points_per_frame, cfg.sigma, rng, cfg.part_aware,
-                             cfg.normal_points, cfg.color_points, cfg.uniform_fraction,
-                             cfg.uniform_pad)  # fmt: skip
-        batch = _to(batch, dev)
-        cond = torch.stack([f.cond for f in fs]).to(dev)
-        tfs = torch.stack([f.tfs for f in fs]).to(dev)
-        if cfg.warmup_steps:
-            for group in opt.param_groups:
-                group["lr"] = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps)
-        terms = step_module(batch, cond, tfs, step)
-        opt.zero_grad(set_to_none=True)
+        batch = _to(batch, self.device)
+        cond = torch.stack([f.cond for f in fs]).to(self.device)
+        tfs = torch.stack([f.tfs for f in fs]).to(self.device)
+        if c.warmup_steps:
+            for group in self.opt.param_groups:
+                group["lr"] = c.lr * min(1.0, (step + 1) / c.warmup_steps)
+        terms = self.step_module(batch, cond, tfs, step)
+        self.opt.zero_grad(set_to_none=True)
         terms["total"].backward()
-        if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(avatar.parameters(), cfg.grad_clip)
-        opt.step()
-        dt = time.perf_counter() - t0
+        if c.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.avatar.parameters(), c.grad_clip)
+        self.opt.step()
         values = {k: float(v.detach()) for k, v in terms.items()}
-        history.append((values["total"], dt))
-        first_loss = values["total"] if first_loss is None else first_loss
-        n_points = batch.points.shape[0] * batch.points.shape[1]
-        if is_main and (step % cfg.log_every == 0 or step == steps - 1):
-            writer.writerow([step] + [f"{values.get(k, float('nan')):.6f}" for k in
-                            ("total", *LOSS_TERMS)]
-                            + [f"{dt:.4f}", f"{n_points / dt:.1f}"])  # fmt: skip
-            log_file.flush()
-            bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
-        done = step + 1
-        if is_main and (done % cfg.checkpoint_every == 0 or done == steps):
-            _save(out, avatar, opt, done)
-        if is_main and val_frames and (done % cfg.val_every == 0 or done == steps):
-            val_acc = occupancy_accuracy(avatar, val_frames, cfg.val_points, val_rng, dev)
-            val_writer.writerow([done, f"{val_acc:.5f}"])
-            val_log.flush()
-            log.info("step %d: held-out occupancy accuracy %.4f", done, val_acc)
-    bar.close()
-    log_file.close()
-    val_log.close()
-    if is_main and steps == start_step and not (out / "checkpoints" / "last.pt").exists():
-        _save(out, avatar, opt, start_step)
-    seconds = time.perf_counter() - t_start
-    its = [dt for _, dt in history]
-    return {"steps": steps, "start_step": start_step, "seconds": seconds,
+        return values, batch.points.shape[0] * batch.points.shape[1]
+
+    def validate(self) -> float:
+        return occupancy_accuracy(
+            self.avatar, self.val_frames, self.cfg.val_points, self.val_rng, self.device
+        )
+
+    def save(self, step: int) -> None:
+        if not self.is_main:
+            return
+        state = {
+            "model": self.avatar.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "step": step,
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": _rng_state(self.rng),
+            "val_rng": _rng_state(self.val_rng),
+        }
+        save_checkpoint(self.out, state)
+
+    # ---- the loop ------------------------------------------------------------------------
+    def fit(self, steps: int) -> dict:
+        c = self.cfg
+        logger = RunLogger(self.out, self.resumed, self.is_main, c.tensorboard)
+        history: list[tuple[float, float]] = []
+        val_acc = None
+        t_start = time.perf_counter()
+        try:
+            if self.is_main and self.val_frames and self.start_step == 0:
+                val_acc = self.validate()
+                logger.validation(0, val_acc)
+                log.info("held-out occupancy accuracy at step 0: %.4f", val_acc)
+            bar = tqdm(
+                range(self.start_step, steps),
+                desc="train",
+                unit="it",
+                disable=None if self.is_main else True,
+                initial=self.start_step,
+                total=steps,
+            )
+            for step in bar:
+                t0 = time.perf_counter()
+                values, n_points = self.step(step)
+                dt = time.perf_counter() - t0
+                history.append((values["total"], dt))
+                if step % c.log_every == 0 or step == steps - 1:
+                    logger.losses(step, values, dt, n_points)
+                    bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
+                done = step + 1
+                if done % c.checkpoint_every == 0 or done == steps:
+                    self.save(done)
+                if self.is_main and self.val_frames and (done % c.val_every == 0 or done == steps):
+                    val_acc = self.validate()
+                    logger.validation(done, val_acc)
+                    log.info("step %d: held-out occupancy accuracy %.4f", done, val_acc)
+            bar.close()
+        finally:
+            logger.close()
+        if steps <= self.start_step and not (self.out / "checkpoints" / "last.pt").exists():
+            self.save(self.start_step)
+        its = [dt for _, dt in history]
+        return {
+            "steps": steps,
+            "start_step": self.start_step,
+            "seconds": time.perf_counter() - t_start,
             "s_per_it": float(np.median(its)) if its else None,
-            "first_loss": first_loss, "last_loss": history[-1][0] if history else None,
-            "val_accuracy": val_acc, "init": init_info}  # fmt: skip
+            "first_loss": history[0][0] if history else None,
+            "last_loss": history[-1][0] if history else None,
+            "val_accuracy": val_acc,
+            "init": self.init_info,
+        }
 
 
-def _to(batch, dev):
+def _to(batch: PointBatch, dev: torch.device) -> PointBatch:
     for k in ("points", "occupancy", "surface", "surface_colors", "surface_normals"):
         setattr(batch, k, getattr(batch, k).to(dev))
     if batch.labels is not None:
@@ -347,40 +369,102 @@ def _to(batch, dev):
     return batch
 
 
-def _save(out: Path, avatar: XAvatar, opt, step: int) -> None:
-    state = {"model": avatar.state_dict(), "optimizer": opt.state_dict(), "step": step,
-             "torch_rng": torch.get_rng_state()}  # fmt: skip
-    tmp = out / "checkpoints" / "last.tmp"
-    torch.save(state, tmp)
-    tmp.replace(out / "checkpoints" / "last.pt")
+def _config_changes(given: dict, stored: dict, prefix: str = "") -> list[str]:
+    """Dotted names of the fields whose values differ between two asdict trees."""
+    out = []
+    for k, v in given.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict) and isinstance(stored.get(k), dict):
+            out += _config_changes(v, stored[k], name + ".")
+        elif json.loads(json.dumps(v)) != stored.get(k):
+            out.append(name)
+    return out
 
 
-def read_run_spec(run: str | Path) -> RunSpec:
-    """The RunSpec of a run folder (any method), with a clear error for anything else."""
-    cfg_path = Path(run) / "config.json"
-    if not cfg_path.exists():
-        raise XAvatarError(f"{run} is not a training run (no config.json)")
-    try:
-        meta = json.loads(cfg_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise XAvatarError(f"{cfg_path} is not readable JSON ({exc})") from exc
-    if meta.get("format") != RUN_FORMAT:
-        raise XAvatarError(f"{cfg_path}: unknown run format {meta.get('format')!r}")
-    try:
-        return RunSpec(**meta["run"])
-    except (KeyError, TypeError) as exc:
-        raise XAvatarError(f"{cfg_path}: not a valid run description ({exc})") from exc
+def fit_neural(
+    data: str | Path | None,
+    out: str | Path,
+    config: NeuralConfig | None,
+    method: str,
+    *,
+    mode: str = "scan",
+    body: str | None = None,
+    body_model_dir: str | Path | None = None,
+    max_steps: int | None = None,
+    device: str = "cpu",
+    seed: int | None = None,
+    resume: bool = False,
+    force: bool = False,
+) -> dict:
+    """Fit a neural method into the run folder ``out``; returns a summary (steps, seconds,
+    s/it, first/last loss, validation accuracy).
 
-
-def load_run(run: str | Path, device: str = "cpu") -> tuple[XAvatar, BodyModel, RunSpec, int]:
-    """Rebuild a trained (X-Avatar or SNARF) avatar from its run folder alone."""
-    run = Path(run)
-    spec = read_run_spec(run)
-    if spec.method not in ("xavatar", "snarf"):
-        raise XAvatarError(f"{run} is a {spec.method} run, not a neural avatar")
-    if not (run / "checkpoints" / "last.pt").exists():
-        raise XAvatarError(f"{run} is not a training run (no checkpoints/last.pt)")
-    avatar, body = build_avatar(spec)
-    ckpt = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
-    avatar.load_state_dict(ckpt["model"])
-    return avatar.to(_device(device)).eval(), body, spec, ckpt["step"]
+    ``config``: the method's resolved config (None with ``resume``: the run's own).  With
+    ``resume`` the run continues exactly where its checkpoint left off (model, optimiser, step,
+    torch and numpy RNG states); ``data``, ``config`` and ``seed`` may be left out, and if given
+    must match the run's (only ``train.steps`` / ``max_steps`` may grow).
+    """
+    if mode != "scan":
+        raise XAvatarError(
+            "--mode rgbd is not implemented yet (training from RGB-D is a later issue)"
+        )
+    check_device(device)
+    out = Path(out)
+    rank = int(os.environ.get("RANK", "0"))
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1 or torch.distributed.is_initialized()
+    if max_steps is not None and max_steps < 0:
+        raise XAvatarError("--max-steps must be ≥ 0")
+    if rank == 0:  # only rank 0 looks at the folder (the others would see its new files)
+        prepare_run_dir(out, resume, force)
+    if resume:
+        record = read_run_record(out)
+        if record.method != method:
+            raise XAvatarError(f"--resume: {out} is a {record.method} run, not {method}")
+        stored = NeuralConfig.from_dict(record.config)
+        if config is not None:
+            changed = [
+                k for k in _config_changes(asdict(config), record.config) if k != "train.steps"
+            ]
+            if changed:
+                raise XAvatarError(
+                    f"--resume: {out} was trained with other settings "
+                    f"({', '.join(changed)}); leave them out to continue it"
+                )
+            stored.train.steps = config.train.steps
+        if data is not None and Path(data).resolve() != Path(record.subject):
+            raise XAvatarError(f"--resume: {out} was trained on {record.subject}, not {data}")
+        if seed is not None and seed != record.seed:
+            raise XAvatarError(f"--resume: {out} was trained with --seed {record.seed}")
+        config = stored
+        subject = Subject.open(record.subject)
+        body_model = build_body(record.body)
+    else:
+        if config is None or data is None:
+            raise XAvatarError("a new run needs --data and a config")
+        subject = Subject.open(data)
+        body_dir = Path(body_model_dir) if body_model_dir else None
+        body_model = open_subject_body(subject, body, body_dir)
+        gender = subject.gender if subject.gender in ("male", "female") else "neutral"
+        config = replace(config, model=replace(config.model), train=replace(config.train))
+        if max_steps is not None:
+            config.train.steps = max_steps
+        record = RunRecord(
+            method=method,
+            config=asdict(config),
+            subject=str(Path(data).resolve()),
+            body=BodySpec(
+                body_model.name,
+                str(body_dir) if body_dir else None,
+                [float(x) for x in subject.shape],
+                gender,
+            ),
+            mode=mode,
+            seed=0 if seed is None else seed,
+        )
+    steps = max_steps if max_steps is not None else config.train.steps
+    trainer = Trainer(out, record, config, device, resume, rank, distributed)
+    trainer.setup(body_model, subject)
+    if resume and steps != trainer.start_step and rank == 0:
+        record.config = asdict(replace(config, train=replace(config.train, steps=steps)))
+        write_run_record(out, record)
+    return trainer.fit(steps)

@@ -2,14 +2,15 @@
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from xavatar.animate.animator import animate
+from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import XAvatarError
-from xavatar.train.data import open_subject_body
-from xavatar.train.displacements import fit_displacements, train_displacements
+from xavatar.methods import load_run
+from xavatar.methods.smplx_d import METHOD, SmplxDConfig, fit_displacements
+from xavatar.run import read_run_record
 
 
 def test_minimal_subject_needs_no_offsets(minimal_subject):
@@ -26,7 +27,7 @@ def test_minimal_subject_needs_no_offsets(minimal_subject):
 
 def test_clothed_fit_reproduces_train_scans_and_animates(tiny_subject, tmp_path):
     run = tmp_path / "smplx-d"
-    s = train_displacements(tiny_subject, run)
+    s = METHOD.fit(tiny_subject, run)
     assert 3 < s["mean_offset_mm"] < 30  # shirt, trousers, hair: millimetres to centimetres
     take = Subject.open(tiny_subject).all_takes("train")[0]
     a = animate(run, take.path, tmp_path / "anim")
@@ -40,21 +41,22 @@ def test_clothed_fit_reproduces_train_scans_and_animates(tiny_subject, tmp_path)
         assert np.median(dist) < 1.5e-3 and np.percentile(dist, 95) < 8e-3
         assert pred.visual.vertex_colors[:, :3].std() > 10
     with pytest.raises(XAvatarError, match="not empty"):
-        train_displacements(tiny_subject, run)
-    with pytest.raises(XAvatarError, match="not a neural avatar"):
-        from xavatar.train.trainer import load_run
+        METHOD.fit(tiny_subject, run)
+    record = read_run_record(run)
+    assert record.method == "smplx-d" and record.config == {"max_offset": 0.1, "every": 1}
+    model, _ = load_run(run)
+    assert model.body.num_vertices == len(model.model.offsets)
 
-        load_run(run)
 
-
-def test_snarf_condition_ignores_the_expression(anny_body):
-    from xavatar.train.trainer import method_condition
-
-    p = anny_body.zero_params(2)
-    p.expression[1] = 0.7
-    p.body_pose[:] = 0.2
-    cond = anny_body.condition(p)
-    snarf = method_condition("snarf", anny_body, cond)
-    assert torch.equal(snarf[0], snarf[1])  # expression removed
-    assert torch.equal(snarf[:, : 3 * anny_body.n_body], cond[:, : 3 * anny_body.n_body])
-    assert torch.equal(method_condition("xavatar", anny_body, cond), cond)
+def test_every_second_frame_and_bad_settings(tiny_subject, tmp_path):
+    take = Subject.open(tiny_subject).all_takes("train")
+    s = METHOD.fit(tiny_subject, tmp_path / "a", SmplxDConfig(every=2))
+    assert s["unmatched"] >= 0
+    with np.load(tmp_path / "a" / "displacements.npz") as z:
+        frames = z["frames"]
+    assert frames.max() == sum(len(t.frames[::2]) for t in take)
+    with pytest.raises(XAvatarError, match="every"):
+        METHOD.fit(tiny_subject, tmp_path / "b", SmplxDConfig(every=0))
+    (tmp_path / "a" / "displacements.npz").write_bytes(b"not an npz")
+    with pytest.raises(XAvatarError, match="not a readable displacements file"):
+        load_run(tmp_path / "a")

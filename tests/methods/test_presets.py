@@ -1,0 +1,60 @@
+"""Golden configs: every preset of every method resolves to the values checked in under
+tests/methods/golden/ (a silent default change fails here).  To change a preset on purpose,
+regenerate with ``python -m tests.methods.test_presets`` and review the diff."""
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from xavatar.errors import XAvatarError
+from xavatar.methods import METHODS, get_method, set_fields
+
+GOLDEN = Path(__file__).parent / "golden"
+PRESETS = [(m, p) for m, method in METHODS.items() for p in method.presets]
+
+
+def _resolved(method: str, preset: str) -> dict:
+    return json.loads(json.dumps(asdict(get_method(method).config(preset))))
+
+
+@pytest.mark.parametrize(("method", "preset"), PRESETS)
+def test_preset_matches_its_golden_file(method, preset):
+    path = GOLDEN / f"{method}-{preset}.json"
+    assert path.exists(), f"no golden file for {method}/{preset}"
+    golden = json.loads(path.read_text())
+    assert _resolved(method, preset) == golden
+    # the dict round-trips into the same config (what a run folder's config.json rebuilds)
+    m = get_method(method)
+    assert asdict(m.config_from_dict(golden)) == asdict(m.config(preset))
+
+
+def test_every_golden_file_is_a_preset():
+    assert {p.stem for p in GOLDEN.glob("*.json")} == {f"{m}-{p}" for m, p in PRESETS}
+
+
+def test_snarf_is_x_avatar_with_its_four_differences():
+    """SNARF is a configuration of the one neural trainer, not a code path."""
+    for preset in ("quick", "paper"):
+        x, s = _resolved("xavatar", preset), _resolved("snarf", preset)
+        diff = {f"{k}.{f}" for k in ("model", "train") for f in x[k] if x[k][f] != s[k][f]}
+        assert diff == {"model.condition", "train.part_aware", "train.rig",
+                        "train.lambda_surface"}  # fmt: skip
+        assert s["model"]["condition"] == "pose" and s["train"]["rig"] == "body_only"
+
+
+def test_presets_are_fresh_copies_and_fields_are_settable():
+    a = get_method("xavatar").config("quick")
+    set_fields(a, {"train.lambda_tv": 0.3, "model.broyden_steps": 5})
+    b = get_method("xavatar").config("quick")
+    assert a.train.lambda_tv == 0.3 and b.train.lambda_tv == 0.0 and b.model.broyden_steps == 30
+    with pytest.raises(XAvatarError, match="unknown setting 'train.nope'"):
+        set_fields(a, {"train.nope": 1})
+    assert set_fields(a, {"train.nope": 1, "train.lr": 0.1}, strict=False) == ["train.lr"]
+
+
+if __name__ == "__main__":  # regenerate the golden files
+    GOLDEN.mkdir(exist_ok=True)
+    for m, p in PRESETS:
+        (GOLDEN / f"{m}-{p}.json").write_text(json.dumps(_resolved(m, p), indent=1) + "\n")

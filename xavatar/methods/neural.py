@@ -1,0 +1,149 @@
+"""The neural avatar methods: one trainer (:mod:`xavatar.train.trainer`), configured.
+
+X-Avatar (:mod:`xavatar.methods.xavatar`) and SNARF (:mod:`xavatar.methods.snarf`) are both a
+:class:`NeuralMethod`; they differ only in their presets (init set, part-aware sampling,
+condition, rig, losses).
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import torch
+import tyro
+
+from xavatar.body.base import BodyModel, BodyParams
+from xavatar.errors import XAvatarError
+from xavatar.methods.base import MethodPreset, PosedMesh, copy_config, pick_preset
+from xavatar.model.avatar import XAvatar
+from xavatar.model.extract import posed_mesh
+from xavatar.run import RunRecord, build_body, load_checkpoint
+from xavatar.train.config import NeuralConfig
+from xavatar.train.trainer import fit_neural
+from xavatar.validate import check_device
+
+
+@dataclass
+class NeuralFitArgs:
+    """Fit a neural avatar to a subject's posed scans (X-Humans layout)."""
+
+    data: Path | None
+    """Subject folder (train/ and test/ takes); may be left out with --resume."""
+    out: Path
+    """Run folder (must be empty unless --resume or --force)."""
+    config: Annotated[NeuralConfig, tyro.conf.arg(name="")] = field(default_factory=NeuralConfig)
+    preset: Literal["quick", "paper"] = "quick"
+    """quick (2-core CPU, minutes) or paper (the published sizes, GPU); sets the defaults of
+    every --model.* and --train.* option below."""
+    mode: Literal["scan", "rgbd"] = "scan"
+    """scan (occupancy from textured scans); rgbd is a later issue."""
+    body: Literal["anny", "smplx"] | None = None
+    """Body model; default: the one the subject is registered with."""
+    body_model_dir: Path | None = None
+    """Folder with SMPLX_<GENDER>.npz (smplx subjects)."""
+    max_steps: int | None = None
+    """Stop after this many steps (default: --train.steps)."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    seed: int | None = None
+    """Random seed of sampling and initialisation (default 0; a resumed run keeps its own)."""
+    resume: bool = False
+    """Continue the run in OUT from its last checkpoint, exactly (its settings are the
+    defaults; changing one is refused)."""
+    force: bool = False
+    """Restart into a non-empty OUT."""
+
+
+class NeuralAnimatable:
+    """A trained neural avatar: marching cubes + skinning per frame (:func:`posed_mesh`)."""
+
+    def __init__(self, avatar: XAvatar, body: BodyModel, step: int) -> None:
+        self.avatar, self.body, self.step = avatar, body, step
+
+    def posed_meshes(
+        self, params: BodyParams, resolution: int, mode: str
+    ) -> Callable[[int], PosedMesh]:
+        with torch.no_grad():
+            posed = self.body(params)
+            cond = self.body.condition(params)
+
+        def frame(i: int) -> PosedMesh:
+            return PosedMesh(
+                *posed_mesh(
+                    self.avatar,
+                    cond[i : i + 1],
+                    posed.bone_transforms[i : i + 1],
+                    resolution,
+                    mode,
+                    posed.vertices[i],
+                )
+            )
+
+        return frame
+
+
+class NeuralMethod:
+    """A :class:`~xavatar.methods.base.Method` backed by the neural trainer."""
+
+    fit_args = NeuralFitArgs
+
+    def __init__(
+        self,
+        name: str,
+        display_name: str,
+        description: str,
+        presets: dict[str, MethodPreset],
+        default_preset: str = "quick",
+    ) -> None:
+        self.name, self.display_name, self.description = name, display_name, description
+        self.presets, self.default_preset = presets, default_preset
+
+    def config(self, preset: str | None = None) -> NeuralConfig:
+        return copy_config(
+            pick_preset(self.name, self.presets, preset or self.default_preset).config
+        )
+
+    def config_from_dict(self, d: dict) -> NeuralConfig:
+        return NeuralConfig.from_dict(d)
+
+    def fit(self, data, out, config: NeuralConfig | None, **options) -> dict:
+        return fit_neural(data, out, config, self.name, **options)
+
+    def default_args(self, preset: str | None = None) -> NeuralFitArgs:
+        preset = preset or self.default_preset
+        return NeuralFitArgs(data=None, out=tyro.MISSING, config=self.config(preset), preset=preset)
+
+    def fit_from_args(self, args: NeuralFitArgs) -> dict:
+        return self.fit(
+            args.data,
+            args.out,
+            args.config,
+            mode=args.mode,
+            body=args.body,
+            body_model_dir=args.body_model_dir,
+            max_steps=args.max_steps,
+            device=args.device,
+            seed=args.seed,
+            resume=args.resume,
+            force=args.force,
+        )
+
+    def describe(self, s: dict) -> str:
+        acc = f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a"
+        return (
+            f"{s['steps']} steps, {s['seconds']:.1f} s, median {s['s_per_it'] or 0:.2f} s/it, "
+            f"loss {s['first_loss'] or 0:.4f} → {s['last_loss'] or 0:.4f}, "
+            f"held-out accuracy {acc}"
+        )
+
+    def load(self, run, record: RunRecord, device: str = "cpu") -> NeuralAnimatable:
+        body = build_body(record.body)
+        avatar = XAvatar(NeuralConfig.from_dict(record.config).model, body)
+        ckpt = load_checkpoint(run)
+        try:
+            avatar.load_state_dict(ckpt["model"])
+        except (KeyError, RuntimeError) as exc:
+            raise XAvatarError(
+                f"{Path(run)}: the checkpoint does not match its config.json ({type(exc).__name__})"
+            ) from exc
+        return NeuralAnimatable(avatar.to(check_device(device)).eval(), body, int(ckpt["step"]))

@@ -1,0 +1,32 @@
+"""The SNARF baseline (Chen et al., ICCV 2021) as the paper compares it: the neural trainer
+with all-bone initialisation (no part-aware sampling or init sets), the fields conditioned on
+body pose only, and no face or hand skinning supervision (body-only rig: no surface skinning
+loss, no finger/jaw/eye joint targets; its skinning starts with rigid hands and face and must
+learn fingers and jaw from occupancy alone).  Sizes are X-Avatar's, preset for preset.
+"""
+
+from dataclasses import replace
+
+from xavatar.methods import xavatar
+from xavatar.methods.base import MethodPreset, copy_config
+from xavatar.methods.neural import NeuralMethod
+from xavatar.train.config import NeuralConfig
+
+
+def snarf_config(base: NeuralConfig) -> NeuralConfig:
+    """SNARF's settings on top of an X-Avatar config of the same sizes."""
+    cfg = copy_config(base)
+    cfg.model = replace(cfg.model, condition="pose")
+    cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0)
+    return cfg
+
+
+METHOD = NeuralMethod(
+    "snarf",
+    "SNARF",
+    "SNARF baseline: all-bone init, body-pose condition, body-only rig (rigid hands and face)",
+    {
+        name: MethodPreset(f"SNARF at X-Avatar's {name} sizes", snarf_config(p.config))
+        for name, p in xavatar.METHOD.presets.items()
+    },
+)

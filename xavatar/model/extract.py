@@ -1,0 +1,74 @@
+"""Posed, coloured meshes of a neural avatar for one frame (what ``animate`` writes).
+
+* ``fast`` — marching cubes of the canonical occupancy conditioned on the frame's θ_b and ψ,
+  then forward skinning of the canonical mesh with the learned weights (no root finding);
+* ``exact`` — marching cubes directly on a posed-space grid, every query root-found with the
+  full init set (much slower: the field itself rather than a skinned mesh).
+
+Per-vertex colours come from the texture field at the canonical correspondences.
+"""
+
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from xavatar.model.avatar import XAvatar
+from xavatar.model.meshing import extract_mesh, largest_component
+
+MeshMode = Literal["fast", "exact"]
+#: Canonical points coloured per texture-field call (memory bound).
+COLOR_CHUNK = 50_000
+
+
+@torch.no_grad()
+def posed_mesh(
+    avatar: XAvatar,
+    cond: Tensor,
+    tfs: Tensor,
+    resolution: int,
+    mode: MeshMode = "fast",
+    body_vertices: Tensor | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The avatar's surface in one pose.
+
+    cond (1, C) body condition, tfs (1, J, 4, 4) canonical → posed bone transforms,
+    body_vertices (V, 3) the posed body (``exact`` mode grids a box around it).
+    Returns vertices (Nv, 3) float, faces (Nf, 3) int, colours (Nv, 3) uint8.
+    """
+    dev = avatar.bbox_min.device
+    cond, tfs = cond.to(dev), tfs.to(dev)
+    if mode == "fast":
+
+        def canonical(x: Tensor) -> Tensor:
+            return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
+
+        lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
+        v, f, _ = extract_mesh(canonical, lo, hi, resolution)
+        v, f = largest_component(v, f)
+        xc = torch.from_numpy(v)[None].to(dev)
+        xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
+    elif mode == "exact":
+        if body_vertices is None:
+            raise ValueError("exact mode needs the posed body vertices (its grid's box)")
+        body_v = body_vertices.cpu().numpy()
+        lo, hi = body_v.min(0) - 0.15, body_v.max(0) + 0.15
+
+        def deformed(x: Tensor) -> Tensor:
+            return avatar.query(x[None].to(dev), cond, tfs)["logits"][0]
+
+        v, f, _ = extract_mesh(deformed, lo, hi, resolution)
+        v, f = largest_component(v, f)
+        xc = avatar.query(torch.from_numpy(v)[None].to(dev), cond, tfs)["xc"]
+        xd = v
+    else:
+        raise ValueError(f"unknown mesh mode {mode!r}; use fast or exact")
+    colors = np.full((len(v), 3), 200, np.uint8)
+    if len(v):
+        rgb = []
+        for s in range(0, xc.shape[1], COLOR_CHUNK):
+            _, c = avatar.normals_and_color(xc[:, s : s + COLOR_CHUNK], cond, tfs)
+            rgb.append(c[0].detach().cpu().numpy())
+        colors = (np.clip(np.concatenate(rgb), 0, 1) * 255).astype(np.uint8)
+    return xd, f, colors

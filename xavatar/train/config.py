@@ -1,0 +1,76 @@
+"""Typed configuration of neural-avatar training.
+
+:class:`NeuralConfig` is the whole config of a neural method (model + training); the named
+presets of X-Avatar and SNARF built from it live in :mod:`xavatar.methods`.
+"""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from xavatar.model.config import ModelConfig
+
+#: Skinning supervision of the rig the avatar starts from (see :mod:`xavatar.train.rig`).
+Rig = Literal["full", "body_only"]
+
+
+@dataclass
+class TrainConfig:
+    """How a neural avatar is fitted (sampling, losses, optimiser, schedule)."""
+
+    steps: int = 45_000
+    frames_per_batch: int = 4
+    points_per_frame: int = 6000
+    uniform_fraction: float = 200 / 5700
+    """Share of uniform points in the bounding box (X-Avatar: 200 of 5700)."""
+    uniform_pad: float = 0.1
+    """Padding (m) of the scan's bounding box that the uniform points fill."""
+    sigma: float = 0.01
+    """Std of the Gaussian offsets of near-surface samples (m)."""
+    lr: float = 1e-3
+    grad_clip: float = 0.1
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up (X-Avatar: none)."""
+    rgb_start: int = 3_000
+    """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
+    normal_points: int = 500
+    """Face surface points per frame with a normal loss."""
+    color_points: int = 1000
+    """Surface points per frame with an RGB loss."""
+    lambda_occ: float = 1.0
+    lambda_normal: float = 1.0
+    lambda_rgb: float = 1.0
+    lambda_bone: float = 1.0
+    lambda_joint: float = 10.0
+    lambda_surface: float = 10.0
+    lambda_tv: float = 0.0
+    """Weight of the voxel skinning field's total-variation term (0: off; MLP fields have none)."""
+    part_aware: bool = True
+    """Part-aware sampling and initialisation (False: SNARF-style, all points use "full")."""
+    rig: Rig = "full"
+    """Skinning supervision: "full" (the body model's weights and joints, fingers and face
+    included: X-Avatar) or "body_only" (hands and face rigid, no finger/jaw/eye joint targets:
+    SNARF on SMPL); see :mod:`xavatar.train.rig`."""
+    init_steps: int = 2000
+    """Pre-training steps of geometry + skinning on the body model (seed §2.2; cached)."""
+    log_every: int = 10
+    tensorboard: bool = True
+    """Also write TensorBoard scalars (RUN/tensorboard/) when the package is installed."""
+    checkpoint_every: int = 1000
+    val_every: int = 1000
+    val_points: int = 4000
+
+
+@dataclass
+class NeuralConfig:
+    """Everything a neural method (X-Avatar, SNARF) is fitted with."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    @staticmethod
+    def from_dict(d: dict) -> "NeuralConfig":
+        """Inverse of ``dataclasses.asdict`` (JSON turns tuples into lists)."""
+        model = dict(d["model"])
+        for k in ("voxel_body_res", "voxel_part_res", "prior_body_res", "prior_part_res"):
+            model[k] = tuple(model[k])
+        return NeuralConfig(ModelConfig(**model), TrainConfig(**d["train"]))
