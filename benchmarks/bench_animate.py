@@ -20,11 +20,13 @@ from xavatar.animate.animator import animate
 def _tiny_run(root: Path) -> tuple[Path, Path]:
     from xavatar.data.synth.config import SynthConfig
     from xavatar.data.synth.subject import synthesize_subject
-    from xavatar.train.trainer import train
+    from xavatar.methods import get_method
 
     subject = root / "subject"
     synthesize_subject(subject, SynthConfig(train_takes=1, test_takes=1, frames=4, test_frames=2))
-    train(subject, root / "run", preset="quick", max_steps=30)
+    get_method("xavatar").fit(
+        subject, root / "run", get_method("xavatar").config("quick"), max_steps=30
+    )
     return root / "run", subject / "test" / "Take1"
 
 

@@ -23,16 +23,16 @@ from xavatar.data.subject_body import open_subject_body
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
+from xavatar.methods import get_method, set_fields
 from xavatar.model.avatar import XAvatar
-from xavatar.model.config import get_preset
 from xavatar.train import losses as L
 from xavatar.train.data import load_frames, sample_batch
 from xavatar.train.init import initialise
-from xavatar.train.trainer import TrainStep, train
+from xavatar.train.trainer import TrainStep
 
 
 def step_times(preset_name: str, subject: Subject, points: int, repeats: int = 3) -> dict:
-    preset = get_preset(preset_name)
+    preset = get_method("xavatar").config(preset_name)
     preset.train.points_per_frame = points
     body = open_subject_body(subject, None, None)
     avatar = XAvatar(preset.model, body)
@@ -43,7 +43,7 @@ def step_times(preset_name: str, subject: Subject, points: int, repeats: int = 3
     batch = sample_batch(frames, points, c.sigma, rng, True, c.normal_points, c.color_points)
     cond = torch.stack([f.cond for f in frames])
     tfs = torch.stack([f.tfs for f in frames])
-    step = TrainStep(avatar, L.BodyPriors(body), preset)
+    step = TrainStep(avatar, L.BodyPriors(body), preset.train)
     out = {}
     part_labels = batch.labels
     for mode, labels in (("part_aware", part_labels), ("all_bones", None)):
@@ -87,8 +87,9 @@ def main() -> None:
             print(f"paper  (1000 pts/frame) step {p['part_aware']['s_per_it']:.2f} vs "
                   f"{p['all_bones']['s_per_it']:.2f} s/it ({p['step_ratio']:.2f}x)")  # fmt: skip
         start = time.perf_counter()
-        run = train(root, Path(tmp) / "run", preset="quick", max_steps=args.steps,
-                    overrides={"val_every": max(args.steps // 4, 1)})  # fmt: skip
+        config = get_method("xavatar").config("quick")
+        set_fields(config, {"train.val_every": max(args.steps // 4, 1)})
+        run = get_method("xavatar").fit(root, Path(tmp) / "run", config, max_steps=args.steps)
         wall = time.perf_counter() - start
         val = (Path(tmp) / "run" / "val.csv").read_text().strip().splitlines()[1:]
         accuracy = [tuple(map(float, r.split(","))) for r in val]

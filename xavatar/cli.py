@@ -100,7 +100,8 @@ def synth(
 
     Args:
         out: subject folder to create (must be empty unless --force).
-        force: write into a non-empty folder.
+        force: write into a non-empty folder (an earlier synth subject there is replaced
+            whole; files synth did not write are kept).
     """
     from xavatar.data.synth.subject import synthesize_subject
 
@@ -138,10 +139,10 @@ def animate(
         resolution: marching-cubes resolution (multi-resolution from 32³).
         mode: fast (forward-skin the canonical mesh) or exact (root finding on a posed grid).
         render: also write a PNG render per frame.
-        video: also write animation.mp4.
-        every: use every n-th frame.
+        video: also write animation.mp4 (H.264, through imageio-ffmpeg).
+        every: use every n-th frame (≥ 1).
         device: cpu or cuda.
-        force: overwrite meshes of an earlier run in OUT.
+        force: overwrite the meshes, PNGs and video of an earlier run in OUT.
     """
     from xavatar.animate.animator import animate as run_animation
 
@@ -167,10 +168,11 @@ def evaluate(
         pred: predicted meshes, PRED/<Take>/NNNN_def.ply (as xavatar animate writes them).
         gt: the subject folder with the ground-truth scans.
         split: train or test.
-        json: write means and per-frame values here (and per-frame arrays to the .npz beside).
+        json: write means and per-frame values to this .json file (and per-frame arrays to
+            the .npz of the same name beside it).
         body_model_dir: SMPL-X model folder (smplx subjects; for part labels).
-        samples: surface samples per mesh.
-        force: overwrite an existing --json file.
+        samples: surface samples per mesh (≥ 1).
+        force: overwrite an existing --json file and its .npz.
     """
     from xavatar.eval.evaluate import evaluate as run_evaluation
 

@@ -1,6 +1,7 @@
 """Safe output handling: outputs go only where the user said, nothing is overwritten silently."""
 
 import os
+import uuid
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -27,6 +28,25 @@ def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = 
     except OSError as exc:
         raise XAvatarError(f"cannot create --out {out}: {exc.strerror or exc}") from exc
     return out
+
+
+def check_writable_dir(folder: str | Path, option: str = "--out") -> Path:
+    """Create ``folder`` if needed and prove that files can be written there, before any work.
+
+    A probe file is written and removed again; anything already in the folder is left alone.
+    Raises a one-line :class:`XAvatarError` naming ``option`` and the reason otherwise.
+    """
+    folder = Path(folder)
+    if any(p.exists() and not p.is_dir() for p in (folder, *folder.parents)):
+        raise XAvatarError(f"{option} {folder}: a part of this path exists and is not a folder")
+    probe = folder / f".xavatar-write-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe.touch(exist_ok=False)
+        probe.unlink()
+    except OSError as exc:
+        raise XAvatarError(f"{option} {folder} is not writable: {exc.strerror or exc}") from exc
+    return folder
 
 
 def cache_dir() -> Path:

@@ -90,6 +90,14 @@ def test_config_json_holds_the_resolved_config(tiny_subject, tmp_path):
     assert meta["config"]["model"]["broyden_steps"] == 12
     assert meta["config"]["model"]["shape_width"] == want.model.shape_width  # preset default
     assert meta["body"]["name"] == "anny" and len(meta["body"]["shape"]) > 0 and meta["version"]
+    # the same losses as TensorBoard scalars (the tensorboard package is a test dependency)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    total = events.Scalars("loss/total")
+    logged = _rows(out / "log.csv")
+    assert [e.step for e in total] == [0] and abs(total[0].value - float(logged[0]["total"])) < 1e-5
 
 
 def test_ddp_single_process(tiny_subject, tmp_path, monkeypatch):

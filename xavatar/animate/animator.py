@@ -23,12 +23,14 @@ from xavatar.io import prepare_output_dir
 from xavatar.methods import load_run
 
 log = logging.getLogger(__name__)
+#: The video ``animate --video`` writes into OUT.
+VIDEO_FILE = "animation.mp4"
 
 
 def load_motion(path: str | Path, body: BodyModel) -> tuple[list[str], BodyParams]:
     """Frame names and parameters from an AMASS/GRAB ``.npz``, a take folder (with ``SMPLX/``
     or ``ANNY/``), or a folder of parameter ``.pkl`` files."""
-    from xavatar.data.params import anny_sizes, params_from_dicts
+    from xavatar.data.params import anny_sizes, check_param_magnitudes, params_from_dicts
 
     path = Path(path)
     if not path.exists():
@@ -44,9 +46,8 @@ def load_motion(path: str | Path, body: BodyModel) -> tuple[list[str], BodyParam
     if not files:
         raise XAvatarError(f"{path}: no motion files (.npz, SMPLX/*.pkl or ANNY/*.pkl)")
     sizes = SMPLX_KEYS if body.name == "smplx" else anny_sizes(body)
-    return [f.stem for f in files], params_from_dicts(
-        [read_params_pkl(f, sizes) for f in files], body
-    )
+    params = params_from_dicts([read_params_pkl(f, sizes) for f in files], body)
+    return [f.stem for f in files], check_param_magnitudes(params, body, files)
 
 
 def front_camera(mesh_bounds: np.ndarray, width: int = 512, height: int = 768):
@@ -58,6 +59,45 @@ def front_camera(mesh_bounds: np.ndarray, width: int = 512, height: int = 768):
     k = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
     eye = center + np.array([0.0, 0.0, 1.3 * size + 0.5])
     return Camera(k, look_at(eye, center), width, height)
+
+
+def output_files(frames: int, render: bool, video: bool) -> list[str]:
+    """The files ``animate`` writes into OUT for ``frames`` frames (all refused without --force
+    when they already exist)."""
+    names = [f"{k:04d}_def.ply" for k in range(frames)]
+    if render:
+        names += [f"{k:04d}.png" for k in range(frames)]
+    if video:
+        names.append(VIDEO_FILE)
+    return names
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 15) -> None:
+    """Frames (H, W, 3) uint8 → an H.264 MP4 through the ffmpeg that ``imageio-ffmpeg`` ships;
+    written to a temporary file beside ``path`` and renamed, so no half video is left."""
+    import os
+
+    try:
+        import imageio_ffmpeg
+    except ImportError as exc:
+        raise XAvatarError(
+            "--video needs the imageio-ffmpeg package (pip install imageio-ffmpeg)"
+        ) from exc
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
+                                             macro_block_size=2, quality=7)  # fmt: skip
+        writer.send(None)  # start ffmpeg
+        for img in frames:
+            writer.send(np.ascontiguousarray(img[..., :3], dtype=np.uint8))
+        writer.close()
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as exc:
+        tmp.unlink(missing_ok=True)
+        raise XAvatarError(
+            f"could not write {path} ({exc}); the meshes are in {path.parent}"
+        ) from exc
 
 
 def animate(
@@ -73,16 +113,21 @@ def animate(
     force: bool = False,
 ) -> dict:
     """Animate a run of any registered method; returns {"frames", "seconds_per_frame",
-    "names", "method", ...}.  ``resolution`` and ``mode`` apply to implicit surfaces only."""
+    "names", "method", ...}.  ``resolution`` and ``mode`` apply to implicit surfaces only.
+
+    Writes OUT/NNNN_def.ply per frame, with ``render`` OUT/NNNN.png and with ``video``
+    OUT/animation.mp4; none of them replaces an existing file without ``force``."""
     if mode not in ("fast", "exact"):
         raise XAvatarError(f"unknown --mode {mode!r}; use fast or exact")
     if resolution < 16:
         raise XAvatarError("--resolution must be ≥ 16")
+    if every < 1:
+        raise XAvatarError(f"--every must be ≥ 1 (use every n-th frame), got {every}")
     model, record = load_run(run, device)
     names, params = load_motion(motion, model.body)
+    picks = list(range(0, params.batch_size, every))
+    out = prepare_output_dir(out, output_files(len(picks), render, video), force=force)
     frame_mesh = model.posed_meshes(params, resolution, mode)
-    picks = list(range(0, params.batch_size, max(every, 1)))
-    out = prepare_output_dir(out, [f"{i:04d}_def.ply" for i in range(len(picks))], force=force)
     times, frames_png = [], []
     for k, i in enumerate(tqdm(picks, desc="animate", unit="frame", disable=None)):
         t0 = time.perf_counter()
@@ -101,14 +146,7 @@ def animate(
                 iio.imwrite(out / f"{k:04d}.png", img)
             frames_png.append(img)
     if video and frames_png:
-        import imageio.v3 as iio
-
-        try:
-            iio.imwrite(out / "animation.mp4", np.stack(frames_png), fps=15, codec="libx264")
-        except Exception as exc:  # no ffmpeg backend: keep the frames, say why
-            raise XAvatarError(
-                f"could not write animation.mp4 ({exc}); the PNG frames are in {out}"
-            ) from exc
+        write_video(out / VIDEO_FILE, frames_png)
     return {"frames": len(picks), "seconds_per_frame": float(np.mean(times)) if times else 0.0,
             "names": [names[i] for i in picks], "mode": mode, "resolution": resolution,
             "method": record.method, "record": record}  # fmt: skip

@@ -185,6 +185,8 @@ class AnnyBody(BodyModel):
     """
 
     name = "anny"
+    expression_range = (-1.0, 2.0)
+    expression_hint = " (Anny facial-action weights, nominally 0 … 1)"
 
     def __init__(self, phenotype: Tensor | None = None) -> None:
         super().__init__()

@@ -17,6 +17,7 @@ Two kinds of bone transforms are returned:
   ``docs/body-models.md`` for measured numbers.
 """
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields, replace
 
@@ -26,7 +27,17 @@ from torch import Tensor, nn
 from xavatar.body import lbs
 from xavatar.body.parts import BONE_GROUP_NAMES
 from xavatar.errors import BodyModelError
-from xavatar.validate import check_tensor
+from xavatar.validate import check_axis_angles, check_tensor
+
+#: Rotation fields of :class:`BodyParams` (axis-angle, radians, 3 values per joint).
+ROTATION_FIELDS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose",
+                   "jaw_pose", "eye_pose")  # fmt: skip
+#: Largest accepted rotation of one joint (rad).  Real captures (AMASS, X-Humans) stay within
+#: 2π; anything beyond 4π is a unit mix-up (degrees) or garbage.
+MAX_JOINT_ANGLE = 4 * math.pi
+#: Largest accepted root translation per axis (m): captures move a few metres; millimetres
+#: passed as metres land far beyond.
+MAX_TRANSLATION = 100.0
 
 
 @dataclass
@@ -151,6 +162,12 @@ class BodyModel(nn.Module, ABC):
     n_shape: int
     bone_names: list[str]
     parents: list[int]
+    #: Accepted range of ``expression`` values and what they are (backends set their own).
+    expression_range: tuple[float, float] = (-10.0, 10.0)
+    expression_hint: str = ""
+    #: Accepted range of ``shape`` values given in BodyParams (None: the backend checks them).
+    shape_range: tuple[float, float] | None = None
+    shape_hint: str = ""
 
     def __init__(self) -> None:
         super().__init__()
@@ -230,7 +247,9 @@ class BodyModel(nn.Module, ABC):
         )
 
     def check_params(self, params: BodyParams) -> BodyParams:
-        """Validate shapes and finiteness; raises :class:`BodyModelError` naming the field."""
+        """Validate shapes, finiteness and plausible magnitudes (joint rotations ≤ 4π rad,
+        translation within ±100 m, expression and shape within the backend's ranges); raises
+        :class:`BodyModelError` naming the field and the allowed range."""
         if not isinstance(params, BodyParams):
             raise BodyModelError(f"expected BodyParams, got {type(params).__name__}")
         b = params.batch_size
@@ -245,6 +264,28 @@ class BodyModel(nn.Module, ABC):
                     f"{self.name} {key} is {value.dtype} on {value.device} but the model is "
                     f"{ref.dtype} on {ref.device}; use params.to(device, dtype)"
                 )
+        self.check_magnitudes(params)
+        return params
+
+    def check_magnitudes(self, params: BodyParams) -> BodyParams:
+        """Refuse absurd values (shapes and finiteness are :meth:`check_params`'s): a joint
+        rotation beyond 4π rad, a translation beyond ±100 m, expression or shape values outside
+        the backend's ranges.  One-line :class:`BodyModelError` naming the field and range."""
+        for key in ROTATION_FIELDS:
+            check_axis_angles(getattr(params, key), f"{self.name} {key}", MAX_JOINT_ANGLE,
+                              error=BodyModelError)  # fmt: skip
+        check_tensor(params.transl, f"{self.name} transl", (params.batch_size, 3),
+                     error=BodyModelError, low=-MAX_TRANSLATION, high=MAX_TRANSLATION,
+                     hint=" m (metres; millimetres given as metres?)")  # fmt: skip
+        low, high = self.expression_range
+        check_tensor(params.expression, f"{self.name} expression",
+                     (params.batch_size, self.n_expression), error=BodyModelError, low=low,
+                     high=high, hint=self.expression_hint)  # fmt: skip
+        if params.shape is not None and self.shape_range is not None:
+            low, high = self.shape_range
+            check_tensor(params.shape, f"{self.name} shape", tuple(params.shape.shape),
+                         error=BodyModelError, low=low, high=high,
+                         hint=self.shape_hint)  # fmt: skip
         return params
 
     def condition(self, params: BodyParams) -> Tensor:

@@ -220,6 +220,10 @@ class SMPLXBody(BodyModel):
     n_hand = 15
     n_expression = N_EXPRESSION
     n_shape = N_BETAS
+    expression_range = (-10.0, 10.0)
+    expression_hint = " (SMPL-X expression coefficients, typically within ±5)"
+    shape_range = (-10.0, 10.0)
+    shape_hint = " (SMPL-X betas, typically within ±5)"
 
     def __init__(
         self,

@@ -17,7 +17,7 @@ import torch
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
 from xavatar.data.xhumans import SMPLX_KEYS, Take, read_params_pkl
-from xavatar.errors import DataError
+from xavatar.errors import BodyModelError, DataError
 
 #: Fields of an Anny parameter file (shape lives in body_model.json, not per frame).
 ANNY_FIELDS = ("global_orient", "transl", "body_pose", "left_hand_pose", "right_hand_pose",
@@ -54,9 +54,25 @@ def params_from_dicts(dicts: list[dict[str, np.ndarray]], body: BodyModel) -> Bo
 def read_take_params(take: Take, body: BodyModel) -> BodyParams:
     """All registrations of a take as one BodyParams batch, in frame order."""
     sizes = SMPLX_KEYS if take.params_dir == "SMPLX" else anny_sizes(body)
-    return params_from_dicts(
-        [read_params_pkl(take.params_file(f), sizes) for f in take.frames], body
-    )
+    files = [take.params_file(f) for f in take.frames]
+    params = params_from_dicts([read_params_pkl(f, sizes) for f in files], body)
+    return check_param_magnitudes(params, body, files)
+
+
+def check_param_magnitudes(params: BodyParams, body: BodyModel, files: list[Path]) -> BodyParams:
+    """``body.check_magnitudes`` on parameters read from ``files`` (one per frame, or one for
+    all frames): a :class:`DataError` naming the file of the first frame out of range."""
+    try:
+        return body.check_magnitudes(params)
+    except BodyModelError as exc:
+        if len(files) != params.batch_size:
+            raise DataError(f"{files[0]}: {exc}") from None
+        for i, path in enumerate(files):
+            try:
+                body.check_magnitudes(params[i])
+            except BodyModelError as frame_exc:
+                raise DataError(f"{path}: {frame_exc}") from None
+        raise
 
 
 def params_to_dicts(params: BodyParams) -> list[dict[str, np.ndarray]]:
@@ -110,7 +126,7 @@ def read_amass_npz(path: str | Path, body: BodyModel) -> BodyParams:
         left_hand_pose=hands[:, :45], right_hand_pose=hands[:, 45:], jaw_pose=opt("pose_jaw", 3),
         eye_pose=opt("pose_eye", 6), expression=opt("expression", body.n_expression), shape=None,
     )  # fmt: skip
-    return z_up_to_y_up(p, body)
+    return z_up_to_y_up(check_param_magnitudes(p, body, [path]), body)
 
 
 def z_up_to_y_up(params: BodyParams, body: BodyModel) -> BodyParams:

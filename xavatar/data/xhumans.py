@@ -50,6 +50,7 @@ SPLITS = ("train", "test")
 SUBJECT_FORMAT = "xavatar-subject"
 SUBJECT_FORMAT_VERSION = 1
 _MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
+_ATLAS_RE = re.compile(r"^atlas-f(\d+)\.pkl$")
 
 #: SMPL-X registration keys and their sizes in the X-Humans pkl files.
 SMPLX_KEYS = {
@@ -90,17 +91,36 @@ def _array(path: Path, data: dict, key: str, cols: int | None, dtype, rows: int 
     return a
 
 
+def _face_indices(path: Path, data: dict) -> np.ndarray:
+    """``faces`` as (F, 3) int64, refusing values that are not whole numbers (a float array of
+    whole numbers, as some exporters write, is accepted)."""
+    raw = _array(path, data, "faces", 3, None)
+    if raw.dtype.kind in "iu":
+        return raw.astype(np.int64)
+    if raw.dtype.kind != "f":
+        raise DataError(f"{path}: faces must be integer vertex indices, got dtype {raw.dtype}")
+    fractional = raw != np.round(raw)
+    if fractional.any():
+        raise DataError(
+            f"{path}: faces must be integer vertex indices, got {raw[fractional][0]:g}"
+        )
+    if raw.size and np.abs(raw).max() >= 2**53:
+        raise DataError(f"{path}: face indices too large (e.g. {np.abs(raw).max():g})")
+    return raw.astype(np.int64)
+
+
 def read_scan_pkl(path: str | Path) -> ScanMesh:
     path = Path(path)
     data = _load_pickle(path)
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a dict with vertices/normals/uvs/faces")
     v = _array(path, data, "vertices", 3, np.float32)
-    f = _array(path, data, "faces", 3, np.int64)
+    f = _face_indices(path, data)
     if len(v) == 0 or len(f) == 0:
         raise DataError(f"{path}: empty mesh")
     if f.min() < 0 or f.max() >= len(v):
-        raise DataError(f"{path}: face indices outside 0..{len(v) - 1}")
+        bad = f[(f < 0) | (f >= len(v))][0]
+        raise DataError(f"{path}: face indices outside 0..{len(v) - 1} (e.g. {bad})")
     n = _array(path, data, "normals", 3, np.float32, len(v)) if "normals" in data else None
     uv = _array(path, data, "uvs", 2, np.float32, len(v)) if "uvs" in data else None
     return ScanMesh(v, f, n, uv)
@@ -329,6 +349,7 @@ class Subject:
             )
         params_dir = "ANNY" if body_model == "anny" else "SMPLX"
         takes = {s: _open_takes(root / s, s, params_dir) for s in splits}
+        _check_atlases(root, [t for split in takes.values() for t in split])
         return Subject(root, body_model, shape, gender, takes, meta)
 
     def all_takes(self, split: str) -> list[Take]:
@@ -384,6 +405,36 @@ def _open_takes(split_dir: Path, split: str, params_dir: str) -> list[Take]:
     if not takes:
         raise DataError(f"{split_dir}: no take folders")
     return takes
+
+
+def _check_atlases(root: Path, takes: list[Take]) -> None:
+    """Every scan has its texture atlas, or none of the subject's scans has one.
+
+    Some atlases missing (a frame of a take, or whole takes while others have them) is a
+    :class:`DataError` naming the first missing file.  A subject without any atlas is accepted
+    with a warning (its scans get a uniform grey colour) unless its scans carry texture
+    coordinates, i.e. expect an atlas that was deleted.
+    """
+    have = {t.path: set(_frame_ids(t.path / "meshes_pkl", _ATLAS_RE)) for t in takes}
+    if not any(have.values()):
+        first = takes[0]
+        if read_scan_pkl(first.mesh_file(first.frames[0])).uvs is not None:
+            raise DataError(
+                f"missing file {first.atlas_file(first.frames[0])}: the scans have texture "
+                "coordinates (uvs) but the subject has no texture atlas at all — restore the "
+                "atlases, or drop 'uvs' from the scans to train without colour"
+            )
+        log.warning("%s: no texture atlases (meshes_pkl/atlas-fXXXXX.pkl); the scans are "
+                    "coloured uniform grey", root)  # fmt: skip
+        return
+    for take in takes:
+        missing = [f for f in take.frames if f not in have[take.path]]
+        if missing:
+            raise DataError(
+                f"missing file {take.atlas_file(missing[0])} (texture atlas): "
+                f"{len(missing)} of the {len(take.frames)} scans of {take.split}/{take.name} "
+                "have no atlas while other scans of the subject do"
+            )
 
 
 # ---- derived data, cached outside the dataset -----------------------------------------------

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError, XAvatarError
 from xavatar.eval.metrics import METRICS, PARTS, frame_metrics, nanmean
+from xavatar.io import check_writable_dir
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,39 @@ def _pred_files(pred: Path, takes) -> dict[str, list[Path]]:
     return out
 
 
+def _output_paths(json_path: Path, force: bool) -> tuple[Path, Path]:
+    """``--json`` and the per-frame ``.npz`` beside it, checked before any metric is computed:
+    the name must end in .json (so the two never coincide), neither may exist without
+    ``force``, and the folder must be writable (created if needed)."""
+    if json_path.suffix.lower() != ".json":
+        raise XAvatarError(
+            f"--json {json_path} must end in .json (the per-frame arrays are written beside "
+            f"it as {json_path.with_suffix('.npz').name})"
+        )
+    npz_path = json_path.with_suffix(".npz")
+    for p in (json_path, npz_path):
+        if p.is_dir():
+            raise XAvatarError(f"--json: {p} is a folder")
+        if p.exists() and not force:
+            raise XAvatarError(f"{p} exists; pass --force to overwrite it")
+    check_writable_dir(json_path.parent, "--json")
+    return json_path, npz_path
+
+
+def _read_prediction(path: Path) -> trimesh.Trimesh:
+    """A predicted mesh, with one-line errors for unreadable, empty or non-finite ones."""
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+    except Exception as exc:
+        raise DataError(f"{path} is not a readable mesh ({exc})") from exc
+    if len(mesh.faces) == 0:
+        raise DataError(f"{path}: empty mesh")
+    bad = int((~np.isfinite(np.asarray(mesh.vertices))).any(1).sum())
+    if bad:
+        raise DataError(f"{path}: {bad} vertices are NaN/inf")
+    return mesh
+
+
 def evaluate(
     pred: str | Path,
     gt: str | Path,
@@ -53,17 +87,17 @@ def evaluate(
     ``<json>.npz`` with the per-frame arrays."""
     from xavatar.data.subject_body import open_subject_body
 
+    if samples < 1:
+        raise XAvatarError(f"--samples must be ≥ 1 (surface samples per mesh), got {samples}")
     pred = Path(pred)
     if not pred.is_dir():
         raise XAvatarError(f"--pred {pred} is not a folder")
     subject = Subject.open(gt)
     takes = subject.all_takes(split)
     files = _pred_files(pred, takes)
+    npz_path = None
     if json_path is not None:
-        json_path = Path(json_path)
-        for p in (json_path, json_path.with_suffix(".npz")):
-            if p.exists() and not force:
-                raise XAvatarError(f"{p} exists; pass --force to overwrite it")
+        json_path, npz_path = _output_paths(Path(json_path), force)
     body = open_subject_body(subject, None, Path(body_model_dir) if body_model_dir else None)
     labels = body.part_labels.numpy()
     rows = []
@@ -71,12 +105,7 @@ def evaluate(
     bar = tqdm(total=total, desc="evaluate", unit="frame", disable=None)
     for take in takes:
         for frame, path in zip(take.frames, files[take.name], strict=True):
-            try:
-                pm = trimesh.load(path, process=False, force="mesh")
-            except Exception as exc:
-                raise DataError(f"{path} is not a readable mesh ({exc})") from exc
-            if len(pm.faces) == 0:
-                raise DataError(f"{path}: empty mesh")
+            pm = _read_prediction(path)
             scan = read_scan_pkl(take.mesh_file(frame))
             gm = trimesh.Trimesh(scan.vertices, scan.faces)
             reg_file = take.registration_ply(frame)
@@ -100,8 +129,7 @@ def evaluate(
     mean = {k: nanmean([r[k] for r in rows]) for k in keys}
     result = {"split": split, "frames": len(rows), "mean": mean, "per_frame": rows}
     if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
         arrays = {k.replace("/", "_"): np.array([r[k] for r in rows]) for k in keys}
-        np.savez(json_path.with_suffix(".npz"), **arrays)
+        np.savez(npz_path, **arrays)
     return result

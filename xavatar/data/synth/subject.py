@@ -12,6 +12,8 @@ longer body vertices plus offsets (and no ``scan_to_body.npy`` is written).
 
 import json
 import logging
+import re
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -45,9 +47,14 @@ from xavatar.data.xhumans import (
     write_scan_pkl,
 )
 from xavatar.errors import XAvatarError
-from xavatar.io import require_empty_dir
+from xavatar.io import check_writable_dir, require_empty_dir
 
 log = logging.getLogger(__name__)
+#: Files synth writes at the top of a subject folder (replaced with --force).
+OWN_FILES = ("gender.txt", "body_model.json", "scan_to_body.npy", "synth.json")
+#: What a take folder written by synth holds (``meshes_ply``/``pcl``: in-dataset caches).
+TAKE_ENTRIES = frozenset({"meshes_pkl", "ANNY", "render", "meshes_ply", "pcl"})
+_TAKE_RE = re.compile(r"^Take\d+$")
 
 
 def _check(cfg: SynthConfig) -> None:
@@ -171,18 +178,63 @@ class ScanBuilder:
         return ScanMesh(scan_v, faces.astype(np.int64), scan_n.astype(np.float32), uvs)
 
 
+def previous_subject(out: Path) -> list[Path]:
+    """The take folders an earlier ``synth`` wrote into ``out`` (removed with --force, together
+    with :data:`OWN_FILES`, so that two subjects never mix).
+
+    Anything synth did not write is refused, not deleted: a take folder under ``train/`` or
+    ``test/`` with another name or other entries (it would be read as part of the subject).
+    Plain files there and everything else in ``out`` are left alone.
+    """
+    takes = []
+    for split in ("train", "test"):
+        folder = out / split
+        if folder.exists() and not folder.is_dir():
+            raise XAvatarError(f"{folder} is a file; synth writes its {split} takes there")
+        for child in sorted(folder.iterdir()) if folder.is_dir() else []:
+            if not child.is_dir():
+                continue
+            foreign = sorted(e.name for e in child.iterdir() if e.name not in TAKE_ENTRIES)
+            if not _TAKE_RE.match(child.name) or foreign:
+                raise XAvatarError(
+                    f"{child} was not written by xavatar synth (it holds "
+                    f"{', '.join(foreign) or 'a foreign take'}); --force replaces only synth's "
+                    f"own takes, so move it out of {out} first"
+                )
+            takes.append(child)
+    for name in OWN_FILES:
+        if (out / name).is_dir():
+            raise XAvatarError(f"{out / name} is a folder; synth writes a file of that name")
+    return takes
+
+
+def _remove_previous_subject(out: Path, takes: list[Path]) -> None:
+    for take in takes:
+        shutil.rmtree(take)
+    for name in OWN_FILES:
+        (out / name).unlink(missing_ok=True)
+    if takes:
+        log.info("synth --force: replaced the %d takes of the earlier subject in %s", len(takes),
+                 out)  # fmt: skip
+
+
 def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -> dict:
-    """Write a synthetic subject to ``out``; returns a summary (frames, seconds, bytes)."""
+    """Write a synthetic subject to ``out``; returns a summary (frames, seconds, bytes).
+
+    With ``force`` into a non-empty folder, an earlier synth subject there is replaced whole
+    (:func:`previous_subject`); files synth does not own are kept."""
     _check(cfg)
     out = Path(out)
     require_empty_dir(out, force, "pass --force to write the subject into it anyway")
+    previous = previous_subject(out)
+    check_writable_dir(out, "--out")
     start = time.perf_counter()
     torch.manual_seed(cfg.seed)
     body = AnnyBody(phenotype=torch.tensor(cfg.phenotype))
     rig = Rig(body)
     builder = ScanBuilder(body, cfg)
     rng = np.random.default_rng(cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
+    _remove_previous_subject(out, previous)
     gender = "female" if cfg.phenotype[0] >= 0.5 else "male"
     (out / "gender.txt").write_text(gender + "\n")
     import anny
