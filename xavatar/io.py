@@ -9,7 +9,8 @@ from xavatar.errors import XAvatarError
 
 
 def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = False) -> Path:
-    """Create ``out_dir`` if needed and refuse to overwrite any of ``files`` without ``force``.
+    """Create ``out_dir`` if needed (proving it writable) and refuse to overwrite any of
+    ``files`` without ``force``.
 
     Only the named files are ever replaced; anything else in the folder is left alone.
     """
@@ -20,32 +21,32 @@ def prepare_output_dir(out_dir: str | Path, files: Iterable[str], force: bool = 
         raise XAvatarError(f"--out {out} exists and is not a folder")
     existing = [name for name in files if (out / name).exists()]
     if existing and not force:
-        raise XAvatarError(
-            f"{out} already holds {', '.join(existing)}; pass --force to overwrite them"
-        )
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise XAvatarError(f"cannot create --out {out}: {exc.strerror or exc}") from exc
-    return out
+        shown = ", ".join(existing[:5]) + (f" and {len(existing) - 5} more" * (len(existing) > 5))
+        raise XAvatarError(f"{out} already holds {shown}; pass --force to overwrite them")
+    return check_writable_dir(out, "--out")
 
 
-def check_writable_dir(folder: str | Path, option: str = "--out") -> Path:
+def check_writable_dir(
+    folder: str | Path, option: str = "--out", target: str | Path | None = None
+) -> Path:
     """Create ``folder`` if needed and prove that files can be written there, before any work.
 
     A probe file is written and removed again; anything already in the folder is left alone.
-    Raises a one-line :class:`XAvatarError` naming ``option`` and the reason otherwise.
+    Raises a one-line :class:`XAvatarError` naming ``option`` (with ``target``, the file the
+    option names, when that is not the folder itself) and the reason otherwise.
     """
     folder = Path(folder)
+    name = f"{option} {folder if target is None else target}"
     if any(p.exists() and not p.is_dir() for p in (folder, *folder.parents)):
-        raise XAvatarError(f"{option} {folder}: a part of this path exists and is not a folder")
+        raise XAvatarError(f"{name}: a part of this path exists and is not a folder")
     probe = folder / f".xavatar-write-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         folder.mkdir(parents=True, exist_ok=True)
         probe.touch(exist_ok=False)
         probe.unlink()
     except OSError as exc:
-        raise XAvatarError(f"{option} {folder} is not writable: {exc.strerror or exc}") from exc
+        where = "" if target is None else f" (folder {folder})"
+        raise XAvatarError(f"{name} is not writable{where}: {exc.strerror or exc}") from exc
     return folder
 
 

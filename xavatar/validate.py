@@ -42,7 +42,7 @@ def check_tensor(
 
 
 def _where(value: torch.Tensor, flat_index: int) -> str:
-    """" (frame b, index j)" of a (B, ...) tensor's flat index; the frame only when B > 1."""
+    """Where a flat index of a (B, ...) tensor lies: " (frame b, index j)", frame only if B > 1."""
     per_frame = max(value[0].numel(), 1) if value.ndim > 1 else 1
     b, j = divmod(flat_index, per_frame)
     frame = f"frame {b}, " if value.ndim > 1 and value.shape[0] > 1 else ""

@@ -236,3 +236,46 @@ def test_bad_params_give_clear_errors(body):
     p.shape = torch.zeros(1, body.n_shape + 1)
     with pytest.raises(BodyModelError):
         body(p)
+
+
+@pytest.mark.parametrize(
+    "field, index, value, message",
+    [
+        ("expression", (1, 3), 100.0, r"expression has 100 \(frame 1, index 3\), outside"),
+        ("body_pose", (0, 7), 1e4, r"body_pose rotates by 1e\+04 rad \(frame 0, joint 2\)"),
+        ("global_orient", (1, 0), -13.0, r"global_orient rotates by 13 rad \(frame 1\); at most"),
+        ("left_hand_pose", (0, 4), 20.0, "left_hand_pose rotates by 20 rad"),
+        ("jaw_pose", (0, 0), 50.0, "jaw_pose rotates by 50 rad"),
+        ("transl", (1, 2), 1500.0, r"transl has 1500 .*\[-100, 100\] m"),
+    ],
+)
+def test_absurd_params_are_refused_naming_the_range(body, field, index, value, message):
+    p = body.zero_params(2)
+    getattr(p, field)[index] = value
+    with pytest.raises(BodyModelError, match=message) as info:
+        body(p)
+    assert "\n" not in str(info.value) and body.name in str(info.value)
+
+
+def test_plausible_params_pass_the_magnitude_checks(body):
+    p = random_params(body, batch_size=4, scale=1.0)
+    p.body_pose[:, :3] = torch.tensor([2 * math.pi - 0.01, 0.0, 0.0])  # a full turn: allowed
+    p.transl[:] = torch.tensor([20.0, -3.0, 40.0])  # a large capture volume
+    low, high = body.expression_range
+    assert low <= 0 and high >= 1 and (body.name == "anny" or high >= 5)
+    p.expression[0] = high
+    assert torch.isfinite(body(p).vertices).all()
+
+
+def test_expression_ranges_follow_the_backend(body):
+    low, high = body.expression_range
+    p = body.zero_params(1)
+    p.expression[0, 0] = high + 0.5
+    with pytest.raises(BodyModelError, match=rf"allowed range \[{low:g}, {high:g}\]"):
+        body(p)
+    if body.name == "smplx":
+        p = body.zero_params(1)
+        p.shape = torch.zeros(1, body.n_shape)
+        p.shape[0, 2] = 30.0
+        with pytest.raises(BodyModelError, match=r"shape has 30 .*betas"):
+            body(p)

@@ -194,3 +194,61 @@ def test_smplx_layout_subject(tmp_path, smplx_body):
         from xavatar.data.params import ANNY_FIELDS
 
         params_from_dicts([{k: np.zeros(3) for k in ANNY_FIELDS}], smplx_body)
+
+
+def test_face_indices_must_be_whole_numbers(tmp_path):
+    v = np.zeros((4, 3), np.float32)
+    m = tmp_path / "m.pkl"
+    m.write_bytes(pickle.dumps({"vertices": v, "faces": np.array([[0, 1, 2], [1, 2, 3.0]])}))
+    assert read_scan_pkl(m).faces.dtype == np.int64  # whole numbers stored as floats: fine
+    for faces, message in (
+        (np.array([[0, 1, 2], [1, 2.5, 3]]), "faces must be integer vertex indices, got 2.5"),
+        (np.array([[0, 1, 2], [1, 2, 4]]), r"face indices outside 0\.\.3 \(e\.g\. 4\)"),
+        (np.array([[0, -1, 2]]), r"face indices outside 0\.\.3 \(e\.g\. -1\)"),
+        (np.array([[True, False, True]]), "faces must be integer vertex indices, got dtype bool"),
+        (np.array([["0", "1", "2"]]), "faces must be integer vertex indices, got dtype <U1"),
+        (np.array([[0, 1, np.nan]]), "faces contains NaN"),
+        (np.array([[0, 1, 1e30]]), "face indices too large"),
+    ):
+        m.write_bytes(pickle.dumps({"vertices": v, "faces": faces}))
+        with pytest.raises(DataError, match=message):
+            read_scan_pkl(m)
+
+
+def test_missing_atlases_are_an_error_naming_the_file(subject_copy):
+    atlas = subject_copy / "train" / "Take2" / "meshes_pkl" / "atlas-f00003.pkl"
+    atlas.unlink()
+    with pytest.raises(DataError, match=r"missing file .*Take2/meshes_pkl/atlas-f00003\.pkl"):
+        Subject.open(subject_copy)
+    for p in (subject_copy / "train" / "Take2" / "meshes_pkl").glob("atlas-*.pkl"):
+        p.unlink()  # a whole take without atlases, while the others have them
+    with pytest.raises(DataError, match="4 of the 4 scans of train/Take2 have no atlas"):
+        Subject.open(subject_copy)
+    for p in subject_copy.rglob("atlas-*.pkl"):
+        p.unlink()  # none at all, but the scans have uvs: the atlases were deleted
+    with pytest.raises(DataError, match="texture coordinates .* no texture atlas at all"):
+        Subject.open(subject_copy)
+
+
+def test_a_subject_without_any_texture_is_accepted_with_a_warning(subject_copy, caplog):
+    for p in subject_copy.rglob("atlas-*.pkl"):
+        p.unlink()
+    for p in subject_copy.rglob("mesh-f*.pkl"):
+        if p.parent.name == "meshes_pkl":
+            data = pickle.loads(p.read_bytes())
+            del data["uvs"]
+            p.write_bytes(pickle.dumps(data))
+    s = Subject.open(subject_copy)
+    assert "no texture atlases" in caplog.text and "grey" in caplog.text
+    take = s.takes["train"][0]
+    assert take.scan_colors(1, read_scan_pkl(take.mesh_file(1))) is None
+
+
+def test_absurd_registration_values_name_the_file(subject_copy, anny_body):
+    take = Subject.open(subject_copy).takes["train"][0]
+    p = take.params_file(3)
+    data = pickle.loads(p.read_bytes())
+    data["expression"][7] = 100.0
+    p.write_bytes(pickle.dumps(data))
+    with pytest.raises(DataError, match=r"mesh-f00003_anny\.pkl: anny expression has 100"):
+        read_take_params(take, anny_body)

@@ -145,6 +145,54 @@ def test_synth_refuses_non_empty_folder_and_bad_options(tmp_path):
         synthesize_subject(tmp_path / "y", SynthConfig(phenotype=(2, 0, 0, 0, 0, 0)))
 
 
+def test_synth_force_replaces_the_earlier_subject_whole(tmp_path, anny_body):
+    """--force over an earlier subject: its extra frames and takes go, user files stay."""
+    out = tmp_path / "s"
+    small = dict(test_takes=1, atlas_size=32, minimal=True)
+    synthesize_subject(out, SynthConfig(train_takes=2, frames=5, test_frames=5, **small))
+    (out / "notes.txt").write_text("keep")
+    (out / "train" / "README.txt").write_text("keep")
+    synthesize_subject(out, SynthConfig(train_takes=1, frames=3, test_frames=3, **small),
+                       force=True)  # fmt: skip
+    s = Subject.open(out)
+    assert [t.name for t in s.takes["train"]] == ["Take1"] and not (out / "train/Take2").exists()
+    assert [t.frames for t in s.takes["train"] + s.takes["test"]] == [[1, 2, 3], [1, 2, 3]]
+    for take in ("train/Take1", "test/Take1"):
+        for sub, pattern in (("meshes_pkl", "mesh-f*.pkl"), ("meshes_pkl", "atlas-f*.pkl"),
+                             ("ANNY", "*.pkl"), ("ANNY", "*.ply")):  # fmt: skip
+            assert len(list((out / take / sub).glob(pattern))) == 3, (take, pattern)
+    assert json.loads((out / "synth.json").read_text())["config"]["frames"] == 3
+    assert (out / "notes.txt").read_text() == "keep"
+    assert (out / "train" / "README.txt").read_text() == "keep"
+
+
+def test_synth_force_refuses_takes_it_did_not_write(tmp_path):
+    out = tmp_path / "s"
+    (out / "train" / "Take1" / "SMPLX").mkdir(parents=True)
+    with pytest.raises(XAvatarError, match=r"Take1 was not written by xavatar synth"):
+        synthesize_subject(out, SynthConfig(), force=True)
+    assert (out / "train" / "Take1" / "SMPLX").is_dir()
+
+
+def test_synth_fails_fast_on_an_unwritable_out(tmp_path, monkeypatch):
+    """The folder is probed before the body model is even built."""
+    import xavatar.data.synth.subject as subject
+
+    monkeypatch.setattr(subject, "AnnyBody", lambda **kw: pytest.fail("built the body first"))
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(XAvatarError, match="not a folder"):
+        synthesize_subject(tmp_path / "file" / "s", SynthConfig())
+    ro = tmp_path / "ro"
+    ro.mkdir()
+
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(type(ro), "touch", refuse)
+    with pytest.raises(XAvatarError, match="--out .* is not writable: Permission denied"):
+        synthesize_subject(ro / "s", SynthConfig())
+
+
 SKIRT_CFG = dict(train_takes=1, test_takes=1, frames=2, test_frames=2, atlas_size=128, seed=5)
 
 

@@ -199,3 +199,76 @@ def test_trains_on_an_smplx_subject_in_the_x_humans_layout(tmp_path, smplx_dir, 
         assert np.abs(np.asarray(pred) - scan.vertices).max() < 1e-3
     with pytest.raises(XAvatarError, match="needs --body-model-dir"):
         fit_neural(root, tmp_path / "run2", small_config(), "xavatar", body="smplx", max_steps=1)
+
+
+def test_deterministic_runs_are_bitwise_equal(tiny_subject, tmp_path):
+    threads = torch.get_num_threads()
+    config = small_config(train__steps=2, train__deterministic=True)
+    for name in ("a", "b"):
+        XAVATAR.fit(tiny_subject, tmp_path / name, config, seed=1)
+    assert torch.get_num_threads() == threads  # the process's settings are restored
+    assert not torch.are_deterministic_algorithms_enabled()
+    from xavatar.run import load_checkpoint
+
+    a, b = (load_checkpoint(tmp_path / n)["model"] for n in ("a", "b"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_progress_lines_when_stderr_is_not_a_terminal(tiny_subject, tmp_path, monkeypatch, caplog):
+    import logging
+
+    from xavatar.train import trainer
+
+    monkeypatch.setattr(trainer, "PROGRESS_SECONDS", 0.0)
+    with caplog.at_level(logging.INFO, logger="xavatar.train.trainer"):
+        XAVATAR.fit(tiny_subject, tmp_path / "run", small_config(train__steps=2))
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("train step")]
+    assert lines[0].startswith("train step 1/2  loss ") and "ETA 0:00:" in lines[0]
+    assert lines[-1].startswith("train step 2/2")
+
+
+def test_resumed_logs_drop_rows_written_after_the_checkpoint(tmp_path):
+    from xavatar.train.trainer import RunLogger
+
+    (tmp_path / "log.csv").write_text("step,total\n" + "".join(f"{i},0.5\n" for i in range(6)))
+    (tmp_path / "val.csv").write_text("step,occupancy_accuracy\n0,0.7\n3,0.8\n5,0.9\n")
+    RunLogger(tmp_path, resume_step=3, enabled=True, tensorboard=False).close()
+    assert [r["step"] for r in _rows(tmp_path / "log.csv")] == ["0", "1", "2"]
+    assert [r["step"] for r in _rows(tmp_path / "val.csv")] == ["0", "3"]
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_and_logs_every_step_once(tiny_subject, tmp_path):
+    """SIGKILL in the middle of training: --resume loses at most one checkpoint interval and
+    log.csv ends with every step exactly once."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    args = ["--data", str(tiny_subject), "--out", str(out), "--max-steps", "12",
+            "--train.checkpoint-every", "2", "--train.points-per-frame", "300",
+            "--train.normal-points", "20", "--train.color-points", "50",
+            "--train.val-every", "100", "--train.log-every", "1"]  # fmt: skip
+    cmd = [sys.executable, "-m", "xavatar.cli", "train"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([*cmd, *args], stderr=subprocess.DEVNULL, env=env)
+    ckpt = out / "checkpoints" / "last.pt"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        rows = _rows(out / "log.csv") if (out / "log.csv").exists() else []
+        if ckpt.exists() and len(rows) >= 5:  # past the checkpoint at step 2 or 4
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "training ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    from xavatar.run import load_checkpoint
+
+    saved = int(load_checkpoint(out)["step"])
+    logged = len(_rows(out / "log.csv"))
+    assert saved >= 2 and logged - saved <= 2  # at most one interval (2 steps) lost
+    assert subprocess.run([*cmd, *args, "--resume"], env=env, capture_output=True).returncode == 0
+    steps = [int(r["step"]) for r in _rows(out / "log.csv")]
+    assert steps == list(range(12)) and int(load_checkpoint(out)["step"]) == 12

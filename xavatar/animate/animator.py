@@ -21,6 +21,7 @@ from xavatar.data.xhumans import SMPLX_KEYS
 from xavatar.errors import XAvatarError
 from xavatar.io import prepare_output_dir
 from xavatar.methods import load_run
+from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
 #: The video ``animate --video`` writes into OUT.
@@ -88,10 +89,12 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 15) -> None:
     try:
         writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
                                              macro_block_size=2, quality=7)  # fmt: skip
-        writer.send(None)  # start ffmpeg
-        for img in frames:
-            writer.send(np.ascontiguousarray(img[..., :3], dtype=np.uint8))
-        writer.close()
+        try:
+            writer.send(None)  # start ffmpeg
+            for img in frames:
+                writer.send(np.ascontiguousarray(img[..., :3], dtype=np.uint8))
+        finally:
+            writer.close()
         os.replace(tmp, path)
     except (OSError, RuntimeError) as exc:
         tmp.unlink(missing_ok=True)
@@ -123,6 +126,7 @@ def animate(
         raise XAvatarError("--resolution must be ≥ 16")
     if every < 1:
         raise XAvatarError(f"--every must be ≥ 1 (use every n-th frame), got {every}")
+    check_device(device)
     model, record = load_run(run, device)
     names, params = load_motion(motion, model.body)
     picks = list(range(0, params.batch_size, every))

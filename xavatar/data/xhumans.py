@@ -101,9 +101,7 @@ def _face_indices(path: Path, data: dict) -> np.ndarray:
         raise DataError(f"{path}: faces must be integer vertex indices, got dtype {raw.dtype}")
     fractional = raw != np.round(raw)
     if fractional.any():
-        raise DataError(
-            f"{path}: faces must be integer vertex indices, got {raw[fractional][0]:g}"
-        )
+        raise DataError(f"{path}: faces must be integer vertex indices, got {raw[fractional][0]:g}")
     if raw.size and np.abs(raw).max() >= 2**53:
         raise DataError(f"{path}: face indices too large (e.g. {np.abs(raw).max():g})")
     return raw.astype(np.int64)

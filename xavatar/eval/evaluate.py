@@ -56,7 +56,7 @@ def _output_paths(json_path: Path, force: bool) -> tuple[Path, Path]:
             raise XAvatarError(f"--json: {p} is a folder")
         if p.exists() and not force:
             raise XAvatarError(f"{p} exists; pass --force to overwrite it")
-    check_writable_dir(json_path.parent, "--json")
+    check_writable_dir(json_path.parent, "--json", json_path)
     return json_path, npz_path
 
 
@@ -70,7 +70,7 @@ def _read_prediction(path: Path) -> trimesh.Trimesh:
         raise DataError(f"{path}: empty mesh")
     bad = int((~np.isfinite(np.asarray(mesh.vertices))).any(1).sum())
     if bad:
-        raise DataError(f"{path}: {bad} vertices are NaN/inf")
+        raise DataError(f"{path}: {bad} of {len(mesh.vertices)} vertices are NaN/inf")
     return mesh
 
 

@@ -56,6 +56,12 @@ class TrainConfig:
     tensorboard: bool = True
     """Also write TensorBoard scalars (RUN/tensorboard/) when the package is installed."""
     checkpoint_every: int = 1000
+    """Checkpoint every this many steps ..."""
+    checkpoint_minutes: float = 5.0
+    """... and at least this often (wall-clock minutes), so a killed run loses little."""
+    deterministic: bool = False
+    """One torch thread and deterministic algorithms: two runs with the same seed give bitwise
+    equal weights (slower; without it, multi-threaded reductions differ in the last bits)."""
     val_every: int = 1000
     val_points: int = 4000
 

@@ -16,7 +16,9 @@ import csv
 import json
 import logging
 import os
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -48,6 +50,8 @@ from xavatar.train.rig import make_rig
 from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
+#: Seconds between progress lines when stderr is not a terminal (CI, nohup).
+PROGRESS_SECONDS = 30.0
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
 LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv")
 
@@ -121,17 +125,38 @@ def _set_rng_state(rng: np.random.Generator, state: str) -> None:
     rng.bit_generator.state = json.loads(state)
 
 
+def _truncate_rows(path: Path, keep) -> None:
+    """Rewrite a CSV log keeping its header and the rows whose integer ``step`` passes ``keep``."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and keep(int(r[0]))]
+    if len(kept) != len(rows):
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows(kept)
+        os.replace(tmp, path)
+
+
 class RunLogger:
     """log.csv / val.csv (and TensorBoard scalars when the package is installed); a no-op on
     ranks other than 0."""
 
-    def __init__(self, out: Path, append: bool, enabled: bool, tensorboard: bool) -> None:
+    def __init__(
+        self, out: Path, resume_step: int | None, enabled: bool, tensorboard: bool
+    ) -> None:
+        """``resume_step``: continue the logs of a resumed run at this step — rows a killed run
+        wrote after its last checkpoint are dropped, so every step is logged exactly once."""
         self.enabled = enabled
         self.tb = None
         if not enabled:
             return
         log_path, val_path = out / "log.csv", out / "val.csv"
-        fresh = not append or not log_path.exists()
+        fresh = resume_step is None or not log_path.exists()
+        if not fresh:
+            _truncate_rows(log_path, lambda step: step < resume_step)
+            _truncate_rows(val_path, lambda step: step <= resume_step)
         self._log = open(log_path, "w" if fresh else "a", newline="")
         self._val = open(val_path, "w" if fresh else "a", newline="")
         self.log_rows, self.val_rows = csv.writer(self._log), csv.writer(self._val)
@@ -311,7 +336,11 @@ class Trainer:
     # ---- the loop ------------------------------------------------------------------------
     def fit(self, steps: int) -> dict:
         c = self.cfg
-        logger = RunLogger(self.out, self.resumed, self.is_main, c.tensorboard)
+        logger = RunLogger(self.out, self.start_step if self.resumed else None, self.is_main,
+                           c.tensorboard)  # fmt: skip
+        # tqdm hides itself when stderr is not a terminal: then log progress lines instead
+        progress_every = None if sys.stderr.isatty() else PROGRESS_SECONDS
+        last_progress = last_save = time.perf_counter()
         history: list[tuple[float, float]] = []
         val_acc = None
         t_start = time.perf_counter()
@@ -337,8 +366,20 @@ class Trainer:
                     logger.losses(step, values, dt, n_points)
                     bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
                 done = step + 1
-                if done % c.checkpoint_every == 0 or done == steps:
+                now = time.perf_counter()
+                overdue = now - last_save >= 60 * c.checkpoint_minutes
+                if done % c.checkpoint_every == 0 or done == steps or overdue:
                     self.save(done)
+                    last_save = now
+                if (
+                    progress_every is not None
+                    and self.is_main
+                    and now - last_progress >= progress_every
+                ):
+                    last_progress = now
+                    eta = np.median([dt for _, dt in history[-20:]]) * (steps - done)
+                    log.info("train step %d/%d  loss %.4f  %.2f s/it  ETA %s", done, steps,
+                             values["total"], dt, _duration(eta))  # fmt: skip
                 if self.is_main and self.val_frames and (done % c.val_every == 0 or done == steps):
                     val_acc = self.validate()
                     logger.validation(done, val_acc)
@@ -359,6 +400,11 @@ class Trainer:
             "val_accuracy": val_acc,
             "init": self.init_info,
         }
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
 def _to(batch: PointBatch, dev: torch.device) -> PointBatch:
@@ -463,8 +509,26 @@ def fit_neural(
         )
     steps = max_steps if max_steps is not None else config.train.steps
     trainer = Trainer(out, record, config, device, resume, rank, distributed)
-    trainer.setup(body_model, subject)
+    with _determinism(config.train.deterministic):
+        trainer.setup(body_model, subject)
     if resume and steps != trainer.start_step and rank == 0:
         record.config = asdict(replace(config, train=replace(config.train, steps=steps)))
         write_run_record(out, record)
-    return trainer.fit(steps)
+    with _determinism(config.train.deterministic):
+        return trainer.fit(steps)
+
+
+@contextmanager
+def _determinism(on: bool):
+    """One thread and deterministic algorithms while ``on`` (restored afterwards)."""
+    if not on:
+        yield
+        return
+    threads, was = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(was)
