@@ -133,3 +133,17 @@ def test_unknown_commands_and_baselines_are_one_line_errors(capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_usage_errors_are_one_line(capsys):
+    """tyro's own errors (bad choice, bad number, missing flag) as one line, exit code 2."""
+    for argv, needle in ((["train", "--data", "x", "--out", "y", "--mode", "slow"],
+                          "invalid choice 'slow' for argument '--mode'"),
+                         (["synth", "--out", "y", "--frames", "abc"], "--frames"),
+                         (["baseline", "smplx-d", "--out", "y"], "--data"),
+                         (["train", "--data", "x", "--out", "y", "--train.lr", "fast"],
+                          "--train.lr")):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("xavatar: error:") and needle in err, err
+        assert len(err.splitlines()) == 1 and "--help" in err, err

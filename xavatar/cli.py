@@ -191,6 +191,7 @@ def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
     import argparse
 
     from xavatar.methods import get_method
+    from xavatar.methods.base import fit_with_args
 
     method = get_method(method_name)
     pre = argparse.ArgumentParser(add_help=False)
@@ -201,10 +202,41 @@ def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
     default = method.default_args(known.preset)
     if known.resume and known.out:
         default.config = _resumed_config(method, Path(known.out)) or default.config
-    args = tyro.cli(method.fit_args, default=default, args=argv, prog=prog,
-                    description=method.description)  # fmt: skip
-    summary = method.fit_from_args(args)
+    args = _parse(method.fit_args, argv, prog, default=default, description=method.description)
+    summary = fit_with_args(method, args)
     log.info("%s: %s, written to %s", prog, method.describe(summary), args.out)
+
+
+def _parse(target, argv: list[str], prog: str, **kwargs):
+    """``tyro.cli`` with its usage errors (an unknown flag, a bad choice) as one line."""
+    import contextlib
+    import io
+
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(target, args=argv, prog=prog, **kwargs)
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise XAvatarError(f"{_one_line(captured.getvalue())} (see `{prog} --help`)") from None
+        raise
+    finally:
+        if captured.getvalue() and not captured.getvalue().lstrip().startswith("╭"):
+            sys.stderr.write(captured.getvalue())  # not a usage error: pass it on
+
+
+def _one_line(text: str) -> str:
+    """The message inside tyro's error panel, without the frame and the help hint."""
+    parts = []
+    for line in text.splitlines():
+        inner = line.strip().strip("│╭╮╰╯").strip()
+        if inner.startswith("─") or inner.startswith("For full helptext"):
+            if parts:
+                break
+            continue
+        if inner:
+            parts.append(inner)
+    return " ".join(" ".join(parts).split()) or "invalid arguments"
 
 
 def _resumed_config(method, out: Path):
@@ -267,7 +299,7 @@ def _dispatch(argv: list[str]) -> None:
             raise XAvatarError(f"unknown baseline {rest[0]!r}; choose from {', '.join(BASELINES)}")
         _fit_command(rest[0], rest[1:], f"xavatar baseline {rest[0]}")
     elif cmd in FUNCTIONS:
-        tyro.cli(FUNCTIONS[cmd], args=rest, prog=f"xavatar {cmd}")
+        _parse(FUNCTIONS[cmd], rest, f"xavatar {cmd}")
     else:
         raise XAvatarError(f"unknown command {cmd!r}; choose from {', '.join(commands)}")
 

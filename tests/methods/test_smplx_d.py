@@ -57,6 +57,9 @@ def test_every_second_frame_and_bad_settings(tiny_subject, tmp_path):
     assert frames.max() == sum(len(t.frames[::2]) for t in take)
     with pytest.raises(XAvatarError, match="every"):
         METHOD.fit(tiny_subject, tmp_path / "b", SmplxDConfig(every=0))
+    with pytest.raises(XAvatarError, match="max-offset must be > 0"):
+        METHOD.fit(tiny_subject, tmp_path / "b", SmplxDConfig(max_offset=-1))
+    assert not (tmp_path / "b").exists()
     (tmp_path / "a" / "displacements.npz").write_bytes(b"not an npz")
     with pytest.raises(XAvatarError, match="not a readable displacements file"):
         load_run(tmp_path / "a")

@@ -64,7 +64,8 @@ class Method(Protocol):
     presets: dict[str, MethodPreset]
     default_preset: str
     fit_args: type
-    """The dataclass the command line is generated from (``fit_from_args`` takes it)."""
+    """The dataclass the command line is generated from: ``data``, ``out``, ``config``,
+    ``preset`` and options that ``fit`` takes as keywords (see :func:`fit_with_args`)."""
 
     def config(self, preset: str | None = None) -> Any:
         """A fresh copy of a preset's config."""
@@ -78,10 +79,6 @@ class Method(Protocol):
         """Fit a subject into the run folder ``out``; returns a summary with ``seconds``."""
         ...
 
-    def fit_from_args(self, args: Any) -> dict:
-        """``fit`` with the options of a parsed ``fit_args`` instance."""
-        ...
-
     def default_args(self, preset: str | None = None) -> Any:
         """A ``fit_args`` instance holding ``preset``'s config (required paths missing)."""
         ...
@@ -93,6 +90,16 @@ class Method(Protocol):
     def load(self, run: str | Path, record: RunRecord, device: str = "cpu") -> Animatable:
         """Rebuild the fitted method from its run folder alone."""
         ...
+
+
+def fit_with_args(method: Method, args: Any) -> dict:
+    """``method.fit`` with a parsed ``method.fit_args`` instance: every field other than the
+    subject, run folder, config and preset name is passed on as a keyword option."""
+    skip = {"data", "out", "config", "preset"}
+    options = {
+        f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in skip
+    }
+    return method.fit(args.data, args.out, args.config, **options)
 
 
 def copy_config(config: Any) -> Any:

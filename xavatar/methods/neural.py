@@ -113,21 +113,6 @@ class NeuralMethod:
         preset = preset or self.default_preset
         return NeuralFitArgs(data=None, out=tyro.MISSING, config=self.config(preset), preset=preset)
 
-    def fit_from_args(self, args: NeuralFitArgs) -> dict:
-        return self.fit(
-            args.data,
-            args.out,
-            args.config,
-            mode=args.mode,
-            body=args.body,
-            body_model_dir=args.body_model_dir,
-            max_steps=args.max_steps,
-            device=args.device,
-            seed=args.seed,
-            resume=args.resume,
-            force=args.force,
-        )
-
     def describe(self, s: dict) -> str:
         acc = f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a"
         return (

@@ -150,16 +150,6 @@ class SmplxDMethod:
     def default_args(self, preset: str | None = None) -> SmplxDFitArgs:
         return SmplxDFitArgs(tyro.MISSING, tyro.MISSING, self.config(preset))
 
-    def fit_from_args(self, args: SmplxDFitArgs) -> dict:
-        return self.fit(
-            args.data,
-            args.out,
-            args.config,
-            body=args.body,
-            body_model_dir=args.body_model_dir,
-            force=args.force,
-        )
-
     def fit(
         self,
         data,
@@ -169,13 +159,13 @@ class SmplxDMethod:
         body: str | None = None,
         body_model_dir=None,
         force: bool = False,
-        **ignored,
     ) -> dict:
-        """Fit on a subject's train scans and write a run folder ``xavatar animate`` reads.
-        ``ignored``: options of other methods (device, seed, …) that do not apply."""
+        """Fit on a subject's train scans and write a run folder ``xavatar animate`` reads."""
         config = config or SmplxDConfig()
         if config.every < 1:
             raise XAvatarError("--every must be ≥ 1")
+        if not config.max_offset > 0:  # also refuses NaN
+            raise XAvatarError(f"--max-offset must be > 0 (metres), not {config.max_offset}")
         out, data = Path(out), Path(data)
         require_empty_dir(out, force, "pass --force to overwrite it")
         t0 = time.perf_counter()

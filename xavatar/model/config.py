@@ -22,14 +22,19 @@ class ModelConfig:
     frequencies: int = 4
     """Positional-encoding frequencies of geometry and texture fields."""
     color_width: int = 256
+    """Texture MLP width (X-Avatar: 256)."""
     color_depth: int = 8
+    """Texture MLP hidden layers (X-Avatar: 8)."""
     color_skip: int | None = 4
+    """Texture MLP skip layer (None: no skip)."""
     condition: Condition = "pose_expression"
     """What the fields see: "pose_expression" (X-Avatar) or "pose" (body pose only, SNARF)."""
     skinning: Literal["mlp", "voxel"] = "mlp"
     """Skinning field: "mlp" (SNARF/X-Avatar network) or "voxel" (grids, Fast-SNARF spirit)."""
     skin_width: int = 128
+    """Skinning MLP width (mlp field only)."""
     skin_depth: int = 5
+    """Skinning MLP hidden layers (mlp field only)."""
     voxel_body_res: tuple[int, int, int] = (24, 48, 40)
     """Body grid resolution (D=z, H=y, W=x) of the voxel skinning field."""
     voxel_part_res: tuple[int, int, int] = (16, 16, 16)
@@ -40,9 +45,14 @@ class ModelConfig:
     """With the body prior: canonical points farther than this (m) from the body are empty
     (at most prior.TRUNCATION).  None: no limit."""
     prior_body_res: tuple[int, int, int] = (48, 96, 64)
+    """Body grid (D, H, W) of the precomputed body SDF (body prior only)."""
     prior_part_res: tuple[int, int, int] = (40, 40, 40)
+    """Hand / head grids of the precomputed body SDF (body prior only)."""
     broyden_steps: int = 50
+    """Broyden iterations of the correspondence search (X-Avatar: 50)."""
     broyden_tolerance: float = 1e-5
+    """Convergence threshold on the residual (m)."""
     broyden_divergence: float = 1.0
+    """Residual (m) beyond which a candidate is dropped as diverged."""
     chunk: int = 200_000
     """Candidates per Broyden chunk (memory bound)."""

@@ -18,8 +18,11 @@ class TrainConfig:
     """How a neural avatar is fitted (sampling, losses, optimiser, schedule)."""
 
     steps: int = 45_000
+    """Optimiser steps of a run (``--max-steps`` overrides it)."""
     frames_per_batch: int = 4
+    """Frames sampled per step."""
     points_per_frame: int = 6000
+    """Occupancy samples per frame (split over parts as in X-Avatar's 5,700)."""
     uniform_fraction: float = 200 / 5700
     """Share of uniform points in the bounding box (X-Avatar: 200 of 5700)."""
     uniform_pad: float = 0.1
@@ -27,7 +30,9 @@ class TrainConfig:
     sigma: float = 0.01
     """Std of the Gaussian offsets of near-surface samples (m)."""
     lr: float = 1e-3
+    """Adam learning rate."""
     grad_clip: float = 0.1
+    """Gradient-norm clipping (0: off)."""
     warmup_steps: int = 0
     """Linear learning-rate warm-up (X-Avatar: none)."""
     rgb_start: int = 3_000
@@ -37,11 +42,17 @@ class TrainConfig:
     color_points: int = 1000
     """Surface points per frame with an RGB loss."""
     lambda_occ: float = 1.0
+    """Weight of the occupancy BCE loss."""
     lambda_normal: float = 1.0
+    """Weight of the face normal loss."""
     lambda_rgb: float = 1.0
+    """Weight of the RGB L1 loss (from rgb_start)."""
     lambda_bone: float = 1.0
+    """Weight of the bone occupancy loss (points along bones are inside)."""
     lambda_joint: float = 10.0
+    """Weight of the joint skinning loss (½ own bone, ½ parent at each joint)."""
     lambda_surface: float = 10.0
+    """Weight of the surface skinning loss (body-model weights at face and hand vertices)."""
     lambda_tv: float = 0.0
     """Weight of the voxel skinning field's total-variation term (0: off; MLP fields have none)."""
     part_aware: bool = True
@@ -53,6 +64,7 @@ class TrainConfig:
     init_steps: int = 2000
     """Pre-training steps of geometry + skinning on the body model (seed §2.2; cached)."""
     log_every: int = 10
+    """Steps between log.csv rows."""
     tensorboard: bool = True
     """Also write TensorBoard scalars (RUN/tensorboard/) when the package is installed."""
     checkpoint_every: int = 1000
@@ -63,7 +75,9 @@ class TrainConfig:
     """One torch thread and deterministic algorithms: two runs with the same seed give bitwise
     equal weights (slower; without it, multi-threaded reductions differ in the last bits)."""
     val_every: int = 1000
+    """Steps between held-out occupancy accuracy measurements (val.csv)."""
     val_points: int = 4000
+    """Near-surface points per held-out frame in that measurement."""
 
 
 @dataclass

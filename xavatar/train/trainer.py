@@ -336,8 +336,9 @@ class Trainer:
     # ---- the loop ------------------------------------------------------------------------
     def fit(self, steps: int) -> dict:
         c = self.cfg
-        logger = RunLogger(self.out, self.start_step if self.resumed else None, self.is_main,
-                           c.tensorboard)  # fmt: skip
+        logger = RunLogger(
+            self.out, self.start_step if self.resumed else None, self.is_main, c.tensorboard
+        )
         # tqdm hides itself when stderr is not a terminal: then log progress lines instead
         progress_every = None if sys.stderr.isatty() else PROGRESS_SECONDS
         last_progress = last_save = time.perf_counter()
@@ -378,8 +379,14 @@ class Trainer:
                 ):
                     last_progress = now
                     eta = np.median([dt for _, dt in history[-20:]]) * (steps - done)
-                    log.info("train step %d/%d  loss %.4f  %.2f s/it  ETA %s", done, steps,
-                             values["total"], dt, _duration(eta))  # fmt: skip
+                    log.info(
+                        "train step %d/%d  loss %.4f  %.2f s/it  ETA %s",
+                        done,
+                        steps,
+                        values["total"],
+                        dt,
+                        _duration(eta),
+                    )
                 if self.is_main and self.val_frames and (done % c.val_every == 0 or done == steps):
                     val_acc = self.validate()
                     logger.validation(done, val_acc)
@@ -463,25 +470,7 @@ def fit_neural(
     if rank == 0:  # only rank 0 looks at the folder (the others would see its new files)
         prepare_run_dir(out, resume, force)
     if resume:
-        record = read_run_record(out)
-        if record.method != method:
-            raise XAvatarError(f"--resume: {out} is a {record.method} run, not {method}")
-        stored = NeuralConfig.from_dict(record.config)
-        if config is not None:
-            changed = [
-                k for k in _config_changes(asdict(config), record.config) if k != "train.steps"
-            ]
-            if changed:
-                raise XAvatarError(
-                    f"--resume: {out} was trained with other settings "
-                    f"({', '.join(changed)}); leave them out to continue it"
-                )
-            stored.train.steps = config.train.steps
-        if data is not None and Path(data).resolve() != Path(record.subject):
-            raise XAvatarError(f"--resume: {out} was trained on {record.subject}, not {data}")
-        if seed is not None and seed != record.seed:
-            raise XAvatarError(f"--resume: {out} was trained with --seed {record.seed}")
-        config = stored
+        record, config = _resumed_run(out, method, data, config, seed)
         subject = Subject.open(record.subject)
         body_model = build_body(record.body)
     else:
@@ -490,23 +479,10 @@ def fit_neural(
         subject = Subject.open(data)
         body_dir = Path(body_model_dir) if body_model_dir else None
         body_model = open_subject_body(subject, body, body_dir)
-        gender = subject.gender if subject.gender in ("male", "female") else "neutral"
         config = replace(config, model=replace(config.model), train=replace(config.train))
         if max_steps is not None:
             config.train.steps = max_steps
-        record = RunRecord(
-            method=method,
-            config=asdict(config),
-            subject=str(Path(data).resolve()),
-            body=BodySpec(
-                body_model.name,
-                str(body_dir) if body_dir else None,
-                [float(x) for x in subject.shape],
-                gender,
-            ),
-            mode=mode,
-            seed=0 if seed is None else seed,
-        )
+        record = _new_record(method, config, subject, body_model, body_dir, mode, seed or 0)
     steps = max_steps if max_steps is not None else config.train.steps
     trainer = Trainer(out, record, config, device, resume, rank, distributed)
     with _determinism(config.train.deterministic):
@@ -516,6 +492,51 @@ def fit_neural(
         write_run_record(out, record)
     with _determinism(config.train.deterministic):
         return trainer.fit(steps)
+
+
+def _new_record(
+    method: str,
+    config: NeuralConfig,
+    subject: Subject,
+    body: BodyModel,
+    body_dir: Path | None,
+    mode: str,
+    seed: int,
+) -> RunRecord:
+    gender = subject.gender if subject.gender in ("male", "female") else "neutral"
+    shape = [float(x) for x in subject.shape]
+    return RunRecord(
+        method=method,
+        config=asdict(config),
+        subject=str(subject.root.resolve()),
+        body=BodySpec(body.name, str(body_dir) if body_dir else None, shape, gender),
+        mode=mode,
+        seed=seed,
+    )
+
+
+def _resumed_run(
+    out: Path, method: str, data, config: NeuralConfig | None, seed: int | None
+) -> tuple[RunRecord, NeuralConfig]:
+    """The record and config of the run to resume; a given value that differs from the run's
+    own (subject, seed, any config field but the step count) is refused."""
+    record = read_run_record(out)
+    if record.method != method:
+        raise XAvatarError(f"--resume: {out} is a {record.method} run, not {method}")
+    stored = NeuralConfig.from_dict(record.config)
+    if config is not None:
+        changed = [k for k in _config_changes(asdict(config), record.config) if k != "train.steps"]
+        if changed:
+            raise XAvatarError(
+                f"--resume: {out} was trained with other settings "
+                f"({', '.join(changed)}); leave them out to continue it"
+            )
+        stored.train.steps = config.train.steps
+    if data is not None and Path(data).resolve() != Path(record.subject):
+        raise XAvatarError(f"--resume: {out} was trained on {record.subject}, not {data}")
+    if seed is not None and seed != record.seed:
+        raise XAvatarError(f"--resume: {out} was trained with --seed {record.seed}")
+    return record, stored
 
 
 @contextmanager
