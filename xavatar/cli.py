@@ -215,28 +215,31 @@ def _parse(target, argv: list[str], prog: str, **kwargs):
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
-            return tyro.cli(target, args=argv, prog=prog, **kwargs)
+            result = tyro.cli(target, args=argv, prog=prog, **kwargs)
     except SystemExit as exc:
         if exc.code not in (0, None):
             raise XAvatarError(f"{_one_line(captured.getvalue())} (see `{prog} --help`)") from None
+        sys.stderr.write(captured.getvalue())
         raise
-    finally:
-        if captured.getvalue() and not captured.getvalue().lstrip().startswith("╭"):
-            sys.stderr.write(captured.getvalue())  # not a usage error: pass it on
+    sys.stderr.write(captured.getvalue())  # warnings of a successful parse
+    return result
 
 
 def _one_line(text: str) -> str:
-    """The message inside tyro's error panel, without the frame and the help hint."""
-    parts = []
+    """The title and message of tyro's error panel (rich draws it with box characters on a
+    terminal, with dashes elsewhere) as one line, without the help hint."""
+    import re
+
+    blocks: list[list[str]] = [[]]
     for line in text.splitlines():
-        inner = line.strip().strip("│╭╮╰╯").strip()
-        if inner.startswith("─") or inner.startswith("For full helptext"):
-            if parts:
-                break
-            continue
-        if inner:
-            parts.append(inner)
-    return " ".join(" ".join(parts).split()) or "invalid arguments"
+        inner = line.strip().strip("│╭╮╰╯|").strip()
+        if re.search(r"[─-]{3,}", inner):  # a rule, or a title drawn into the top rule
+            title = inner.strip("─- ")
+            blocks += [[title], []] if title else [[]]
+        elif inner:
+            blocks[-1].append(inner)
+    texts = [" ".join(b) for b in blocks if b and not b[0].startswith("For full helptext")]
+    return ": ".join(" ".join(t.split()) for t in texts) or "invalid arguments"
 
 
 def _resumed_config(method, out: Path):
