@@ -217,14 +217,14 @@ def test_deterministic_runs_are_bitwise_equal(tiny_subject, tmp_path):
 def test_progress_lines_when_stderr_is_not_a_terminal(tiny_subject, tmp_path, monkeypatch, caplog):
     import logging
 
-    from xavatar.train import trainer
+    from xavatar import progress
 
-    monkeypatch.setattr(trainer, "PROGRESS_SECONDS", 0.0)
-    with caplog.at_level(logging.INFO, logger="xavatar.train.trainer"):
+    monkeypatch.setattr(progress, "PROGRESS_SECONDS", 0.0)
+    with caplog.at_level(logging.INFO, logger="xavatar"):
         XAVATAR.fit(tiny_subject, tmp_path / "run", small_config(train__steps=2))
-    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("train step")]
-    assert lines[0].startswith("train step 1/2  loss ") and "ETA 0:00:" in lines[0]
-    assert lines[-1].startswith("train step 2/2")
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("train ")]
+    assert lines[0].startswith("train 1/2 it  ") and "ETA 0:00:" in lines[0], lines
+    assert "loss=" in lines[0] and lines[-1].startswith("train 2/2 it")
 
 
 def test_resumed_logs_drop_rows_written_after_the_checkpoint(tmp_path):

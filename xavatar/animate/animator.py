@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from tqdm import tqdm
 
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_amass_npz, read_params_pkl
@@ -21,6 +20,7 @@ from xavatar.data.xhumans import SMPLX_KEYS
 from xavatar.errors import XAvatarError
 from xavatar.io import prepare_output_dir
 from xavatar.methods import load_run
+from xavatar.progress import Progress
 from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
@@ -133,7 +133,7 @@ def animate(
     out = prepare_output_dir(out, output_files(len(picks), render, video), force=force)
     frame_mesh = model.posed_meshes(params, resolution, mode)
     times, frames_png = [], []
-    for k, i in enumerate(tqdm(picks, desc="animate", unit="frame", disable=None)):
+    for k, i in enumerate(Progress(picks, "animate", unit="frame")):
         t0 = time.perf_counter()
         v, f, colors = frame_mesh(i)
         mesh = trimesh.Trimesh(v, f, vertex_colors=colors, process=False)

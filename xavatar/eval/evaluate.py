@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from tqdm import tqdm
 
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError, XAvatarError
 from xavatar.eval.metrics import METRICS, PARTS, frame_metrics, nanmean
 from xavatar.io import check_writable_dir
+from xavatar.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def evaluate(
     labels = body.part_labels.numpy()
     rows = []
     total = sum(len(t.frames) for t in takes)
-    bar = tqdm(total=total, desc="evaluate", unit="frame", disable=None)
+    bar = Progress(desc="evaluate", total=total, unit="frame")
     for take in takes:
         for frame, path in zip(take.frames, files[take.name], strict=True):
             pm = _read_prediction(path)

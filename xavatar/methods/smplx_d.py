@@ -24,7 +24,6 @@ import torch
 import trimesh
 import tyro
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_take_params
@@ -34,6 +33,7 @@ from xavatar.errors import XAvatarError
 from xavatar.io import require_empty_dir
 from xavatar.methods.base import MethodPreset, PosedMesh, copy_config, pick_preset
 from xavatar.model.displaced import DisplacedBody, vertex_rotations
+from xavatar.progress import Progress
 from xavatar.run import BodySpec, RunRecord, build_body, write_run_record
 
 log = logging.getLogger(__name__)
@@ -81,7 +81,7 @@ def fit_displacements(
     count = np.zeros(n)
     takes = subject.all_takes(split)
     total = sum(len(t.frames[::every]) for t in takes)
-    bar = tqdm(total=total, desc="smplx-d fit", unit="frame", disable=None)
+    bar = Progress(desc="smplx-d fit", total=total, unit="frame")
     for take in takes:
         params = read_take_params(take, body)
         with torch.no_grad():

@@ -20,7 +20,7 @@ import torch
 
 from xavatar.body.base import BodyModel
 from xavatar.errors import XAvatarError
-from xavatar.io import require_empty_dir
+from xavatar.io import check_writable_dir, require_empty_dir
 
 RUN_FORMAT = "xavatar-run/2"
 CONFIG_FILE = "config.json"
@@ -111,6 +111,10 @@ def prepare_run_dir(out: str | Path, resume: bool = False, force: bool = False) 
             raise XAvatarError(f"--resume: {out} has no {CHECKPOINT.as_posix()} to resume from")
         return out
     require_empty_dir(out, force, "pass --resume to continue it or --force to restart")
+    existed = out.exists()
+    check_writable_dir(out, "--out")  # before any frame is loaded
+    if not existed:
+        out.rmdir()  # created by the check; the run creates it again once it starts
     return out
 
 

@@ -16,7 +16,6 @@ import csv
 import json
 import logging
 import os
-import sys
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, replace
@@ -25,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
 from xavatar.body.base import BodyModel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
 from xavatar.model.avatar import XAvatar
+from xavatar.progress import Progress
 from xavatar.run import (
     BodySpec,
     RunRecord,
@@ -50,8 +49,6 @@ from xavatar.train.rig import make_rig
 from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
-#: Seconds between progress lines when stderr is not a terminal (CI, nohup).
-PROGRESS_SECONDS = 30.0
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
 LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv")
 
@@ -339,9 +336,7 @@ class Trainer:
         logger = RunLogger(
             self.out, self.start_step if self.resumed else None, self.is_main, c.tensorboard
         )
-        # tqdm hides itself when stderr is not a terminal: then log progress lines instead
-        progress_every = None if sys.stderr.isatty() else PROGRESS_SECONDS
-        last_progress = last_save = time.perf_counter()
+        last_save = time.perf_counter()
         history: list[tuple[float, float]] = []
         val_acc = None
         t_start = time.perf_counter()
@@ -350,43 +345,22 @@ class Trainer:
                 val_acc = self.validate()
                 logger.validation(0, val_acc)
                 log.info("held-out occupancy accuracy at step 0: %.4f", val_acc)
-            bar = tqdm(
-                range(self.start_step, steps),
-                desc="train",
-                unit="it",
-                disable=None if self.is_main else True,
-                initial=self.start_step,
-                total=steps,
-            )
-            for step in bar:
+            bar = Progress(desc="train", total=steps, initial=self.start_step, enabled=self.is_main)
+            for step in range(self.start_step, steps):
                 t0 = time.perf_counter()
                 values, n_points = self.step(step)
                 dt = time.perf_counter() - t0
                 history.append((values["total"], dt))
                 if step % c.log_every == 0 or step == steps - 1:
                     logger.losses(step, values, dt, n_points)
-                    bar.set_postfix(loss=f"{values['total']:.4f}", s_it=f"{dt:.2f}")
+                bar.set_postfix(loss=f"{values['total']:.4f}")
+                bar.update()
                 done = step + 1
                 now = time.perf_counter()
                 overdue = now - last_save >= 60 * c.checkpoint_minutes
                 if done % c.checkpoint_every == 0 or done == steps or overdue:
                     self.save(done)
                     last_save = now
-                if (
-                    progress_every is not None
-                    and self.is_main
-                    and now - last_progress >= progress_every
-                ):
-                    last_progress = now
-                    eta = np.median([dt for _, dt in history[-20:]]) * (steps - done)
-                    log.info(
-                        "train step %d/%d  loss %.4f  %.2f s/it  ETA %s",
-                        done,
-                        steps,
-                        values["total"],
-                        dt,
-                        _duration(eta),
-                    )
                 if self.is_main and self.val_frames and (done % c.val_every == 0 or done == steps):
                     val_acc = self.validate()
                     logger.validation(done, val_acc)
@@ -407,11 +381,6 @@ class Trainer:
             "val_accuracy": val_acc,
             "init": self.init_info,
         }
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
 def _to(batch: PointBatch, dev: torch.device) -> PointBatch:

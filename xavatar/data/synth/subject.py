@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from tqdm import tqdm
 
 from xavatar.body.anny_backend import AnnyBody
 from xavatar.data.params import params_to_dicts
@@ -48,6 +47,7 @@ from xavatar.data.xhumans import (
 )
 from xavatar.errors import XAvatarError
 from xavatar.io import check_writable_dir, require_empty_dir
+from xavatar.progress import Progress
 
 log = logging.getLogger(__name__)
 #: Files synth writes at the top of a subject folder (replaced with --force).
@@ -250,8 +250,8 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
     programs = {"train": TRAIN_PROGRAM[: cfg.train_takes], "test": TEST_PROGRAM[: cfg.test_takes]}
     total = sum(len(p) for p in programs.values())
     takes_meta = []
-    bar = tqdm(total=cfg.train_takes * cfg.frames + cfg.test_takes * cfg.test_frames,
-               desc="synth", unit="frame", disable=None)  # fmt: skip
+    n_total = cfg.train_takes * cfg.frames + cfg.test_takes * cfg.test_frames
+    bar = Progress(desc="synth", total=n_total, unit="frame")
     for split, program in programs.items():
         n_frames = cfg.frames if split == "train" else cfg.test_frames
         for k, spec in enumerate(program):
