@@ -12,7 +12,7 @@ LAYERS = {  # package → layer; a module may import its own package and lower l
     "body": 2,
     "render": 3, "model": 3,
     "data": 4, "run": 4,
-    "train": 5, "register": 5,
+    "train": 5, "register": 5, "motion": 5,
     "methods": 6,
     "animate": 7, "eval": 7,
     "demo": 8,

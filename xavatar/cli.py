@@ -133,8 +133,9 @@ def animate(
 
     Args:
         run: a run folder (xavatar train --out, or xavatar baseline ... --out).
-        motion: a take folder (SMPLX/*.pkl or ANNY/*.pkl), a folder of .pkl files, or an
-            AMASS/GRAB .npz file.
+        motion: a take folder (SMPLX/*.pkl or ANNY/*.pkl), a folder of .pkl files, or a
+            motion file imported on the fly (.bvh, AMASS/GRAB or xavatar .npz, joint-position
+            .npz, ARKit .csv; see xavatar motion import).
         out: output folder for the meshes (and PNG / MP4).
         resolution: marching-cubes resolution (multi-resolution from 32³).
         mode: fast (forward-skin the canonical mesh) or exact (root finding on a posed grid).
@@ -182,6 +183,89 @@ def evaluate(
         log.info("%-5s CD %.2f mm  CD-MAX %.2f mm  NC %.3f  IoU(vol) %.3f  IoU(bbox) %.3f", part,
                  m[f"{part}/cd"], m[f"{part}/cd_max"], m[f"{part}/nc"], m[f"{part}/iou_volume"],
                  m[f"{part}/iou_bbox"])  # fmt: skip
+
+
+def motion_import(
+    file: Annotated[Path, tyro.conf.Positional],
+    out: Path,
+    body: Literal["anny", "smplx"] = "anny",
+    body_model_dir: Path | None = None,
+    like: Path | None = None,
+    fps: float = 30.0,
+    face: Path | None = None,
+    force: bool = False,
+) -> None:
+    """Import a captured motion (BVH, AMASS/GRAB or xavatar npz, joint positions, ARKit CSV).
+
+    Writes the take folder OUT: ANNY/mesh-fXXXXX_anny.pkl + .ply (or SMPLX/…_smplx.pkl + .ply)
+    per frame, as xavatar synth writes them and xavatar animate --motion reads them, and
+    OUT/import_report.json (skeleton family, what was mapped and left at rest, scale, per-joint
+    errors, frames, fps).
+
+    Args:
+        file: the motion: .bvh (CMU, Mixamo/MotionBuilder, SMPL-X names, xavatar exports), .npz
+            (AMASS/GRAB SMPL-X or SMPL-H, xavatar export, joint positions) or .csv (ARKit face
+            curves only).
+        out: take folder to write (existing frames are replaced only with --force).
+        body: body model to drive: anny (default) or smplx (needs --body-model-dir).
+        body_model_dir: folder holding SMPLX_<GENDER>.npz (smplx only).
+        like: a subject or run folder whose body shape (and so bone lengths) to use.
+        fps: frame rate of the take (the source is resampled).
+        face: a Live Link Face CSV whose ARKit curves drive the face (anny only).
+        force: overwrite the files of an earlier import in OUT.
+    """
+    from xavatar.motion.importer import import_motion
+
+    r = import_motion(file, out, body=body, body_model_dir=body_model_dir, like=like, fps=fps,
+                      face=face, force=force)  # fmt: skip
+    err = r.get("mean_joint_error_mm", {})
+    log.info("motion import: %d frames at %g fps (%s skeleton) onto %s, mean joint error body "
+             "%s mm, fingers %s mm; written to %s", r["frames"], r["fps"], r.get("family", "face"),
+             body, err.get("body", "-"), err.get("fingers", "-"), out)  # fmt: skip
+
+
+def motion_export(
+    take: Annotated[Path, tyro.conf.Positional],
+    format: Literal["bvh", "npz"],
+    out: Path,
+    body_model_dir: Path | None = None,
+    like: Path | None = None,
+    fps: float | None = None,
+    force: bool = False,
+) -> None:
+    """Export a take folder (ANNY/ or SMPLX/ parameter files) to BVH or AMASS-style npz.
+
+    Args:
+        take: the take folder (xavatar motion import --out, or a subject's train|test/TakeN).
+        format: bvh (the whole skeleton, centimetres, Y up) or npz (AMASS keys, Z up).
+        out: the file to write (.bvh or .npz).
+        body_model_dir: folder holding SMPLX_<GENDER>.npz (SMPL-X takes).
+        like: a subject or run folder whose body shape to use (default: the take's own).
+        fps: frame rate written (default: the take's, else 30).
+        force: overwrite OUT.
+    """
+    from xavatar.motion.export import export_take
+
+    r = export_take(take, format, out, body_model_dir=body_model_dir, like=like, fps=fps,
+                    force=force)  # fmt: skip
+    log.info("motion export: %d frames of a %s take at %g fps, written to %s", r["frames"],
+             r["body"], r["fps"], out)  # fmt: skip
+
+
+MOTION_COMMANDS = {"import": motion_import, "export": motion_export}
+
+
+def _motion_command(argv: list[str]) -> None:
+    if not argv or argv[0] in ("-h", "--help"):
+        lines = "\n".join(f"  {n:<7} {_summary(f)}" for n, f in MOTION_COMMANDS.items())
+        print(f"usage: xavatar motion {{import,export}} [OPTIONS]\n\n{lines}")  # noqa: T201
+        if not argv:
+            raise SystemExit(2)
+        return
+    if argv[0] not in MOTION_COMMANDS:
+        raise XAvatarError(f"unknown motion command {argv[0]!r}; choose from import, export")
+    fn = MOTION_COMMANDS[argv[0]]
+    _parse(fn, argv[1:], f"xavatar motion {argv[0]}")
 
 
 def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
@@ -279,6 +363,7 @@ def _dispatch(argv: list[str]) -> None:
         "baseline": f"Fit a baseline of the paper's comparison ({', '.join(BASELINES)}).",
         "animate": _summary(animate),
         "evaluate": _summary(evaluate),
+        "motion": "Import captured motion (BVH, AMASS npz, joints, ARKit CSV) or export a take.",
         "demo": _summary(demo),
     }
     if not argv or argv[0] in ("-h", "--help"):
@@ -301,6 +386,8 @@ def _dispatch(argv: list[str]) -> None:
         if rest[0] not in BASELINES:
             raise XAvatarError(f"unknown baseline {rest[0]!r}; choose from {', '.join(BASELINES)}")
         _fit_command(rest[0], rest[1:], f"xavatar baseline {rest[0]}")
+    elif cmd == "motion":
+        _motion_command(rest)
     elif cmd in FUNCTIONS:
         _parse(FUNCTIONS[cmd], rest, f"xavatar {cmd}")
     else:

@@ -29,15 +29,23 @@ VIDEO_FILE = "animation.mp4"
 
 
 def load_motion(path: str | Path, body: BodyModel) -> tuple[list[str], BodyParams]:
-    """Frame names and parameters from an AMASS/GRAB ``.npz``, a take folder (with ``SMPLX/``
-    or ``ANNY/``), or a folder of parameter ``.pkl`` files."""
+    """Frame names and parameters from a motion file (``.bvh``, AMASS/GRAB or xavatar
+    ``.npz``, joint-position ``.npz``, ARKit ``.csv``: imported on the fly for ``body``'s shape
+    through :mod:`xavatar.motion`, at its default 30 fps), a take folder (with ``SMPLX/`` or
+    ``ANNY/``), or a folder of parameter ``.pkl`` files."""
     from xavatar.data.params import anny_sizes, check_param_magnitudes, params_from_dicts
+    from xavatar.motion import MOTION_SUFFIXES
 
     path = Path(path)
     if not path.exists():
         raise XAvatarError(f"motion {path} does not exist")
-    if path.is_file() and path.suffix == ".npz":
-        p = read_amass_npz(path, body)
+    if path.is_file() and path.suffix.lower() in MOTION_SUFFIXES:
+        if path.suffix.lower() == ".npz" and body.name == "smplx" and _is_split_amass(path):
+            p = read_amass_npz(path, body)  # the user's own SMPL-X motion: exact, no resampling
+        else:
+            from xavatar.motion.importer import DEFAULT_FPS, motion_params
+
+            p, _ = motion_params(path, body, fps=DEFAULT_FPS)
         return [f"{i:04d}" for i in range(p.batch_size)], p
     folder = path
     for sub in ("SMPLX", "ANNY"):
@@ -49,6 +57,15 @@ def load_motion(path: str | Path, body: BodyModel) -> tuple[list[str], BodyParam
     sizes = SMPLX_KEYS if body.name == "smplx" else anny_sizes(body)
     params = params_from_dicts([read_params_pkl(f, sizes) for f in files], body)
     return [f.stem for f in files], check_param_magnitudes(params, body, files)
+
+
+def _is_split_amass(path: Path) -> bool:
+    """An AMASS/GRAB npz with the split keys (root_orient, pose_body, pose_hand)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {"root_orient", "pose_body", "pose_hand", "trans"} <= set(f.files)
+    except Exception:
+        return False  # the motion reader reports what is wrong with the file
 
 
 def front_camera(mesh_bounds: np.ndarray, width: int = 512, height: int = 768):
