@@ -147,3 +147,9 @@ def test_usage_errors_are_one_line(capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("xavatar: error:") and needle in err, err
         assert len(err.splitlines()) == 1 and "--help" in err, err
+
+
+def test_resume_refuses_a_preset(capsys):
+    assert main(["train", "--out", "somewhere", "--resume", "--preset", "paper"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "leave out --preset" in err and len(err.splitlines()) == 1

@@ -284,6 +284,8 @@ def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
     pre.add_argument("--out")
     known, _ = pre.parse_known_args(argv)
     default = method.default_args(known.preset)
+    if known.resume and any(a == "--preset" or a.startswith("--preset=") for a in argv):
+        raise XAvatarError("--resume continues a run with its own settings; leave out --preset")
     if known.resume and known.out:
         default.config = _resumed_config(method, Path(known.out)) or default.config
     args = _parse(method.fit_args, argv, prog, default=default, description=method.description)
