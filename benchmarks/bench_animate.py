@@ -30,6 +30,39 @@ def _tiny_run(root: Path) -> tuple[Path, Path]:
     return root / "run", subject / "test" / "Take1"
 
 
+def color_paths(run: Path, motion: Path) -> dict:
+    """One frame's mesh + colours with the texture field's normal taken from the posed mesh
+    (default) vs from the field (−J⁻ᵀ∇f, the reference), and how far the colours differ."""
+    import numpy as np
+    import torch
+
+    from xavatar.animate.animator import load_motion
+    from xavatar.methods import load_run
+    from xavatar.model.extract import posed_mesh
+
+    model, _ = load_run(run)
+    _, params = load_motion(motion, model.body)
+    with torch.no_grad():
+        posed, cond = model.body(params[0:1]), model.body.condition(params[0:1])
+    out = {}
+    for res in (128, 256):
+        times, colors = {}, {}
+        for source in ("field", "mesh"):
+            start = time.perf_counter()
+            _, _, colors[source] = posed_mesh(model.avatar, cond, posed.bone_transforms, res,
+                                              "fast", normals=source)  # fmt: skip
+            times[source] = time.perf_counter() - start
+        diff = np.abs(colors["mesh"].astype(float) - colors["field"].astype(float)).mean(1)
+        out[res] = {"field_normals_s": times["field"], "mesh_normals_s": times["mesh"],
+                    "ratio": times["field"] / times["mesh"],
+                    "rgb_diff_mean": float(diff.mean()),
+                    "rgb_diff_p95": float(np.percentile(diff, 95))}  # fmt: skip
+        print(f"colours {res}³: field normals {times['field']:.2f} s, mesh normals "
+              f"{times['mesh']:.2f} s ({out[res]['ratio']:.1f}x); |Δrgb| mean "
+              f"{diff.mean():.2f}/255")  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", type=Path)
@@ -60,6 +93,7 @@ def main() -> None:
             report["exact_64_s_per_frame"] / report["fast_64_s_per_frame"]
         )
         print(f"fast vs exact (reference) at 64³: {report['ratio_exact_vs_fast_64']:.1f}x")
+        report["colors"] = color_paths(run, motion)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
 

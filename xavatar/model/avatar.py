@@ -121,11 +121,20 @@ class XAvatar(nn.Module):
                 jac = jac.detach()
             n = torch.linalg.solve(jac.transpose(-1, -2), grad.unsqueeze(-1)).squeeze(-1)
             normals = -n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        rgb = None
-        if color:
-            cond_rgb = torch.cat([embedded.expand(*feature.shape[:-1], -1), feature], dim=-1)
-            rgb = torch.sigmoid(self.color_net(torch.cat([x, normals], dim=-1), cond_rgb))
+        rgb = self._rgb(x, normals, embedded, feature) if color else None
         return normals, rgb
+
+    def _rgb(self, x: Tensor, normals: Tensor, embedded: Tensor, feature: Tensor) -> Tensor:
+        cond_rgb = torch.cat([embedded.expand(*feature.shape[:-1], -1), feature], dim=-1)
+        return torch.sigmoid(self.color_net(torch.cat([x, normals], dim=-1), cond_rgb))
+
+    def color(self, xc: Tensor, normals: Tensor, cond: Tensor) -> Tensor:
+        """Colours (B, N, 3) in [0, 1] at canonical xc (B, N, 3) for given deformed-space
+        normals (B, N, 3) — e.g. the posed mesh's vertex normals, which skips the two gradients
+        :meth:`normals_and_color` takes (the field's normal of the same surface)."""
+        c = (cond * self.cond_mask)[:, None, :]
+        _, embedded, feature = self.shape_net(xc, c, return_features=True)
+        return self._rgb(xc, normals, embedded, feature)
 
     # ---- deformed space ------------------------------------------------------------------
     def query(

@@ -18,6 +18,9 @@ from xavatar.model.avatar import XAvatar
 from xavatar.model.meshing import extract_mesh, largest_component
 
 MeshMode = Literal["fast", "exact"]
+#: Where the texture field's normal input comes from: the posed mesh's vertex normals (cheap),
+#: or the field itself, −J⁻ᵀ∇f (two gradients per vertex: the reference).
+NormalSource = Literal["mesh", "field"]
 #: Canonical points coloured per texture-field call (memory bound).
 COLOR_CHUNK = 50_000
 
@@ -30,11 +33,15 @@ def posed_mesh(
     resolution: int,
     mode: MeshMode = "fast",
     body_vertices: Tensor | None = None,
+    normals: NormalSource = "mesh",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The avatar's surface in one pose.
 
     cond (1, C) body condition, tfs (1, J, 4, 4) canonical → posed bone transforms,
     body_vertices (V, 3) the posed body (``exact`` mode grids a box around it).
+    ``normals``: the texture field's normal input (``"field"`` is the reference; ``"mesh"``
+    uses the posed mesh's area-weighted vertex normals, the same surface's normal at a fraction
+    of the cost; measured in benchmarks/bench_animate.py).
     Returns vertices (Nv, 3) float, faces (Nf, 3) int, colours (Nv, 3) uint8.
     """
     dev = avatar.bbox_min.device
@@ -66,9 +73,26 @@ def posed_mesh(
         raise ValueError(f"unknown mesh mode {mode!r}; use fast or exact")
     colors = np.full((len(v), 3), 200, np.uint8)
     if len(v):
+        if normals == "mesh":
+            n = torch.from_numpy(vertex_normals(np.asarray(xd), f)).float()[None].to(dev)
         rgb = []
         for s in range(0, xc.shape[1], COLOR_CHUNK):
-            _, c = avatar.normals_and_color(xc[:, s : s + COLOR_CHUNK], cond, tfs)
+            part = slice(s, s + COLOR_CHUNK)
+            if normals == "mesh":
+                c = avatar.color(xc[:, part].float(), n[:, part], cond)
+            else:
+                _, c = avatar.normals_and_color(xc[:, part], cond, tfs)
             rgb.append(c[0].detach().cpu().numpy())
         colors = (np.clip(np.concatenate(rgb), 0, 1) * 255).astype(np.uint8)
     return xd, f, colors
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of a triangle mesh (outward for the
+    counter-clockwise faces marching cubes gives)."""
+    tri = vertices[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2·area
+    n = np.zeros_like(vertices, dtype=np.float64)
+    for k in range(3):
+        np.add.at(n, faces[:, k], face_n)
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
