@@ -15,7 +15,7 @@ LAYERS = {  # package → layer; a module may import its own package and lower l
     "train": 5, "register": 5, "motion": 5,
     "methods": 6,
     "animate": 7, "eval": 7,
-    "demo": 8,
+    "demo": 8, "viewer": 8,
     "cli": 9,
 }  # fmt: skip
 

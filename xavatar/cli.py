@@ -185,6 +185,46 @@ def evaluate(
                  m[f"{part}/iou_bbox"])  # fmt: skip
 
 
+def view(
+    run: Annotated[Path | None, tyro.conf.Positional] = None,
+    compare: tuple[Path, ...] = (),
+    motion: Path | None = None,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    resolution: int = 64,
+    device: str = "cpu",
+) -> None:
+    """Open runs in a browser viewer: pose with sliders, play a motion, compare side by side.
+
+    Serves http://HOST:PORT/ (this machine only by default) until Ctrl+C.  Needs the viewer
+    extra: pip install xavatar[viewer].
+
+    Args:
+        run: a run folder, or a demo folder (xavatar demo --out; its runs side by side, on the
+            first test take of its subject).
+        compare: more run (or demo) folders to show beside RUN.
+        motion: a take folder, a take name of the run's subject (e.g. Take1) or a motion file
+            (.bvh, AMASS/xavatar .npz, joint .npz, ARKit .csv); its scans are shown beside when
+            it is a take with scans.
+        port: port to serve on.
+        host: address to serve on (0.0.0.0 opens it to the network).
+        resolution: marching-cubes resolution once a slider rests (half of it while dragging).
+        device: cpu or cuda.
+    """
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise XAvatarError("the viewer needs viser: pip install xavatar[viewer]") from None
+    from xavatar.validate import check_device
+    from xavatar.viewer.app import view as serve
+
+    check_device(device)
+    runs = ([run] if run is not None else []) + list(compare)
+    if not runs:
+        raise XAvatarError("give a run or demo folder (xavatar view RUN) or --compare RUN_A RUN_B")
+    serve(runs, motion, host=host, port=port, resolution=resolution, device=device)
+
+
 def motion_import(
     file: Annotated[Path, tyro.conf.Positional],
     out: Path,
@@ -348,7 +388,8 @@ def _usage(commands: dict[str, str]) -> str:
     )
 
 
-FUNCTIONS = {"body": body, "synth": synth, "animate": animate, "evaluate": evaluate, "demo": demo}
+FUNCTIONS = {"body": body, "synth": synth, "animate": animate, "evaluate": evaluate, "demo": demo,
+             "view": view}  # fmt: skip
 #: Methods reachable as ``xavatar baseline NAME``.
 BASELINES = ("snarf", "smplx-d")
 
@@ -367,6 +408,7 @@ def _dispatch(argv: list[str]) -> None:
         "evaluate": _summary(evaluate),
         "motion": "Import captured motion (BVH, AMASS npz, joints, ARKit CSV) or export a take.",
         "demo": _summary(demo),
+        "view": _summary(view),
     }
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage(commands))  # noqa: T201

@@ -94,7 +94,7 @@ def skeleton_bvh(
     world = np.eye(3) if world is None else world
     # rest pose of the file: Anny posed by rest_glob (bones between table joints unrotated)
     pos0 = {}
-    for name, bone, parent in table:
+    for name, _, parent in table:
         if parent is None:
             pos0[name] = rest[idx[name]]
         else:
@@ -147,8 +147,9 @@ def t_pose(body):
     rest = rest_joints(body).numpy()
     glob = np.broadcast_to(np.eye(3), (body.num_bones, 3, 3)).copy()
     for side, sign in (("L", 1), ("R", -1)):
-        a, b = body.bone_names.index(f"upperarm01.{side}"), body.bone_names.index(
-            f"lowerarm01.{side}"
+        a, b = (
+            body.bone_names.index(f"upperarm01.{side}"),
+            body.bone_names.index(f"lowerarm01.{side}"),
         )
         d = rest[b] - rest[a]
         d /= np.linalg.norm(d)

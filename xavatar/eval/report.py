@@ -238,6 +238,7 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         f"<p>Total demo time: {results['total_seconds']:.0f} s. Hardware: "
         f"{html.escape(hw_text)}.</p>"
         f"<h2>Renders (test frames)</h2><p>Columns: {html.escape(columns)}</p>{images}"
+        f"<p>Open this folder in the viewer: <code>xavatar view {html.escape(str(out))}</code></p>"
         f"</body></html>"
     )
     html_path = out / "report.html"

@@ -17,7 +17,7 @@ from xavatar.body.base import BodyModel, BodyParams
 from xavatar.errors import XAvatarError
 from xavatar.methods.base import MethodPreset, PosedMesh, copy_config, pick_preset
 from xavatar.model.avatar import XAvatar
-from xavatar.model.extract import posed_mesh
+from xavatar.model.extract import SurfaceTracker, posed_mesh
 from xavatar.run import RunRecord, build_body, load_checkpoint
 from xavatar.train.config import NeuralConfig
 from xavatar.train.trainer import fit_neural
@@ -67,17 +67,14 @@ class NeuralAnimatable:
             posed = self.body(params)
             cond = self.body.condition(params)
 
+        # one tracker per sequence: frames are meshed in order (animate, viewer timelines)
+        tracker = SurfaceTracker(self.avatar, resolution) if mode == "track" else None
+
         def frame(i: int) -> PosedMesh:
-            return PosedMesh(
-                *posed_mesh(
-                    self.avatar,
-                    cond[i : i + 1],
-                    posed.bone_transforms[i : i + 1],
-                    resolution,
-                    mode,
-                    posed.vertices[i],
-                )
-            )
+            tfs = posed.bone_transforms[i : i + 1]
+            mesh = posed_mesh(self.avatar, cond[i : i + 1], tfs, resolution, mode,
+                              posed.vertices[i], tracker=tracker)  # fmt: skip
+            return PosedMesh(*mesh)
 
         return frame
 

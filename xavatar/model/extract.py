@@ -2,6 +2,9 @@
 
 * ``fast`` — marching cubes of the canonical occupancy conditioned on the frame's θ_b and ψ,
   then forward skinning of the canonical mesh with the learned weights (no root finding);
+* ``track`` — as ``fast``, but the canonical surface is extracted once per sequence and then
+  moved onto each frame's iso-surface by a few Newton steps along the occupancy gradient
+  (:class:`SurfaceTracker`), re-extracted when tracking fails;
 * ``exact`` — marching cubes directly on a posed-space grid, every query root-found with the
   full init set (much slower: the field itself rather than a skinned mesh).
 
@@ -17,7 +20,7 @@ from torch import Tensor
 from xavatar.model.avatar import XAvatar
 from xavatar.model.meshing import extract_mesh, largest_component
 
-MeshMode = Literal["fast", "exact"]
+MeshMode = Literal["track", "fast", "exact"]
 #: Where the texture field's normal input comes from: the posed mesh's vertex normals (cheap),
 #: or the field itself, −J⁻ᵀ∇f (two gradients per vertex: the reference).
 NormalSource = Literal["mesh", "field"]
@@ -34,11 +37,13 @@ def posed_mesh(
     mode: MeshMode = "fast",
     body_vertices: Tensor | None = None,
     normals: NormalSource = "mesh",
+    tracker: "SurfaceTracker | None" = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The avatar's surface in one pose.
 
     cond (1, C) body condition, tfs (1, J, 4, 4) canonical → posed bone transforms,
-    body_vertices (V, 3) the posed body (``exact`` mode grids a box around it).
+    body_vertices (V, 3) the posed body (``exact`` mode grids a box around it); ``tracker``:
+    the sequence's :class:`SurfaceTracker` (``track`` mode; one per sequence, frames in order).
     ``normals``: the texture field's normal input (``"field"`` is the reference; ``"mesh"``
     uses the posed mesh's area-weighted vertex normals, the same surface's normal at a fraction
     of the cost; measured in benchmarks/bench_animate.py).
@@ -46,7 +51,13 @@ def posed_mesh(
     """
     dev = avatar.bbox_min.device
     cond, tfs = cond.to(dev), tfs.to(dev)
-    if mode == "fast":
+    if mode == "track":
+        if tracker is None:
+            raise ValueError("track mode needs the sequence's SurfaceTracker")
+        xc, f = tracker.surface(cond)
+        v = xc[0].cpu().numpy()
+        xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
+    elif mode == "fast":
 
         def canonical(x: Tensor) -> Tensor:
             return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
@@ -96,3 +107,67 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(n, faces[:, k], face_n)
     return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+class SurfaceTracker:
+    """The canonical surface of a sequence, extracted once and then tracked.
+
+    Frame to frame only the condition (θ_b, ψ) changes, and with it the canonical iso-surface
+    moves by millimetres to centimetres (folds, expressions).  Instead of marching cubes per
+    frame, each vertex takes ``steps`` Newton steps x ← x − f(x) ∇f / |∇f|² on the frame's
+    occupancy logit (along the normal, so the triangulation stays valid).  Where that fails —
+    a vertex still farther than ``tolerance`` (m, estimated |f| / |∇f|) from the iso-surface
+    after its steps, e.g. where the topology changes — the whole surface is re-extracted at
+    full resolution (``extractions`` counts those).  Compared with per-frame extraction in
+    tests/model/test_extract.py and benchmarks/bench_animate.py.
+    """
+
+    def __init__(self, avatar: XAvatar, resolution: int, steps: int = 3,
+                 tolerance: float = 1e-3, max_step: float = 0.01,
+                 max_failures: float = 0.002) -> None:  # fmt: skip
+        self.avatar, self.resolution, self.steps = avatar, resolution, steps
+        self.tolerance, self.max_step, self.max_failures = tolerance, max_step, max_failures
+        self.vertices: Tensor | None = None  # (1, V, 3) canonical
+        self.faces: np.ndarray | None = None
+        self.extractions = 0
+
+    def surface(self, cond: Tensor) -> tuple[Tensor, np.ndarray]:
+        """Canonical vertices (1, V, 3) and faces (F, 3) of the iso-surface for cond (1, C)."""
+        if self.vertices is not None:
+            moved, distance = self._newton(self.vertices, cond)
+            failed = ~torch.isfinite(distance) | (distance > self.tolerance)
+            if float(failed.float().mean()) <= self.max_failures:
+                self.vertices = moved
+                return moved, self.faces
+        self._extract(cond)
+        return self.vertices, self.faces
+
+    def _extract(self, cond: Tensor) -> None:
+        avatar = self.avatar
+        dev = avatar.bbox_min.device
+
+        def canonical(x: Tensor) -> Tensor:
+            return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
+
+        lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
+        v, f, _ = extract_mesh(canonical, lo, hi, self.resolution)
+        v, f = largest_component(v, f)
+        self.vertices, self.faces = torch.from_numpy(v)[None].to(dev), f
+        self.extractions += 1
+
+    def _newton(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        """``steps`` Newton steps towards f = 0; returns the points and their estimated
+        distance |f| / |∇f| (m) to the iso-surface before the last step's update."""
+        distance = torch.full(x.shape[:-1], float("inf"), device=x.device)
+        for _ in range(self.steps):
+            with torch.enable_grad():
+                xg = x.detach().requires_grad_(True)
+                logit = self.avatar.canonical_occupancy(xg, cond)
+                grad = torch.autograd.grad(logit.sum(), xg)[0]
+            norm2 = grad.pow(2).sum(-1).clamp_min(1e-12)
+            step = (logit.detach() / norm2)[..., None] * grad
+            length = step.norm(dim=-1, keepdim=True)
+            step = step * (self.max_step / length.clamp_min(self.max_step))  # at most max_step
+            distance = logit.detach().abs() / norm2.sqrt()
+            x = x.detach() - step
+        return x, distance

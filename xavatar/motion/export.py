@@ -25,8 +25,8 @@ from xavatar.data.xhumans import SMPLX_KEYS, read_params_pkl
 from xavatar.errors import DataError, XAvatarError
 from xavatar.io import check_writable_dir
 from xavatar.motion.bvh import write_bvh
-from xavatar.motion.kinematics import body_rotations, rest_joints, to_axis_angle, to_matrix
 from xavatar.motion.importer import DEFAULT_FPS, REPORT_FILE, body_for
+from xavatar.motion.kinematics import body_rotations, rest_joints, to_axis_angle, to_matrix
 
 #: AMASS Z-up world → xavatar Y-up world is R_x(−90°); export applies the inverse.
 Y_UP_TO_Z_UP = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -105,7 +105,8 @@ def fit_joints(
     bones: list[int],
     finger: list[bool],
     body: BodyModel,
-    iterations: int = 400,
+    iterations: int = 150,
+    fk=forward_kinematics,
 ) -> tuple[BodyParams, dict]:
     """target (T, K, 3) positions of body-model joints ``bones`` (K,) → BodyParams and a
     report (mean error in mm for body and finger joints, jerk of input and output)."""
@@ -122,10 +123,8 @@ def fit_joints(
     free = sorted(b for b in has_target_below if b in mapped or b == 0)
     # bones between mapped joints (twist, metacarpal) carry no rotation of their own
     free_index = torch.tensor(free)
-    is_finger_bone = torch.tensor([
-        any(bones[k] == b and finger[k] for k in range(len(bones))) for b in free
-    ])  # fmt: skip
-    aa = torch.zeros(t, len(free), 3, requires_grad=True)
+    init = _initial_rotations(target.double(), bones, free, rest.double(), parents)
+    aa = init.float().requires_grad_(True)
     hips = [k for k, b in enumerate(bones) if b == 0]
     start = target[:, hips[0]] - rest[0] if hips else target.mean(1) - rest[bones].mean(0)
     transl = start.clone().requires_grad_(True)
@@ -136,7 +135,7 @@ def fit_joints(
     def joints_of(aa_, transl_):
         rot = eye.clone()
         rot[:, free_index] = to_matrix(aa_)
-        _, pos = forward_kinematics(rot, rest, parents, rest[0] + transl_)
+        _, pos = fk(rot, rest, parents, rest[0] + transl_)
         return pos[:, tgt_idx]
 
     def loss_fn(pos):
@@ -147,18 +146,15 @@ def fit_joints(
             loss = loss + SMOOTH_WEIGHT * (acc**2).sum(-1).mean()
         return loss + REST_WEIGHT * (aa**2).sum(-1).mean()
 
-    opt = torch.optim.Adam([aa, transl], lr=0.05)
+    opt = torch.optim.Adam([aa, transl], lr=0.01)
     for it in range(iterations):
         if it == iterations // 2:
             for g in opt.param_groups:
-                g["lr"] = 0.01
+                g["lr"] = 0.003
         opt.zero_grad()
         pos = joints_of(aa, transl)
         loss = loss_fn(pos)
         loss.backward()
-        with torch.no_grad():
-            if it < iterations // 4:  # fingers wait until the arms are in place
-                aa.grad[:, is_finger_bone] = 0
         opt.step()
     with torch.no_grad():
         pos = joints_of(aa, transl)
@@ -173,12 +169,67 @@ def fit_joints(
             "fingers": round(float(err[:, fmask].mean()), 2) if fmask.any() else 0.0,
         },
         "jerk_mm_per_frame3": {"input": round(_jerk(target), 3), "output": round(_jerk(pos), 3)},
-        "joint_error_mm_per_joint": {body.bone_names[b]: round(float(err[:, k].mean()), 2)
-                                     for k, b in enumerate(bones)},  # fmt: skip
-        "target_bones_at_rest": [body.bone_names[b] for b in range(body.num_bones)
-                                 if b not in free and b != 0],  # fmt: skip
+        "joint_error_mm_per_joint": {
+            body.bone_names[b]: round(float(err[:, k].mean()), 2) for k, b in enumerate(bones)
+        },  # fmt: skip
+        "target_bones_at_rest": [
+            body.bone_names[b] for b in range(body.num_bones) if b not in free and b != 0
+        ],  # fmt: skip
     }
     return params, report
+
+
+def _initial_rotations(target, bones, free, rest, parents) -> torch.Tensor:
+    """Top-down initial guess (T, len(free), 3): each free bone turns the rest offsets of its
+    nearest targeted joints below it onto their targets (Kabsch; one joint: the smallest
+    rotation), given its parent's rotation."""
+    from xavatar.motion.kinematics import to_axis_angle
+
+    t = target.shape[0]
+    k_of = {b: k for k, b in enumerate(bones)}
+    near: dict[int, list[int]] = {b: [] for b in free}
+    for b in bones:
+        p = parents[b]
+        while p >= 0 and p not in near:
+            p = parents[p]
+        if p >= 0:
+            near[p].append(b)
+    glob = {}
+    out = torch.zeros(t, len(free), 3, dtype=target.dtype)
+    eye = torch.eye(3, dtype=target.dtype).expand(t, 3, 3)
+    for n, b in enumerate(free):
+        p = parents[b]
+        while p >= 0 and p not in glob:
+            p = parents[p]
+        g_parent = glob.get(p, eye)
+        kids = near[b]
+        if b in k_of:
+            here = target[:, k_of[b]]
+        else:
+            here = None
+        if here is None or not kids:
+            glob[b] = g_parent
+            continue
+        src = torch.stack([(g_parent @ (rest[c] - rest[b])) for c in kids], 1)  # (T, K, 3)
+        dst = torch.stack([target[:, k_of[c]] - here for c in kids], 1)
+        if len(kids) == 1:
+            a = src[:, 0] / src[:, 0].norm(dim=-1, keepdim=True)
+            d = dst[:, 0] / dst[:, 0].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            v = torch.cross(a, d, dim=-1)
+            c = (a * d).sum(-1).clamp(-1 + 1e-6, 1)
+            vx = torch.zeros(t, 3, 3, dtype=target.dtype)
+            vx[:, 0, 1], vx[:, 0, 2], vx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+            vx = vx - vx.transpose(-1, -2)
+            r = eye + vx + vx @ vx / (1 + c)[:, None, None]
+        else:
+            h = dst.transpose(-1, -2) @ src  # Σ d sᵀ
+            u, _, vt = torch.linalg.svd(h)
+            sign = torch.sign(torch.linalg.det(u @ vt))
+            fix = torch.diag_embed(torch.stack([torch.ones_like(sign)] * 2 + [sign], -1))
+            r = u @ fix @ vt
+        glob[b] = r @ g_parent
+        out[:, n] = to_axis_angle(g_parent.transpose(-1, -2) @ glob[b])
+    return out
 
 
 def _jerk(pos: torch.Tensor) -> float:

@@ -39,8 +39,9 @@ def bvh_source(path: str | Path, fps: float | None) -> SourceMotion:
     """A BVH file as a :class:`SourceMotion`, resampled to ``fps`` (None: the file's rate)."""
     bvh = read_bvh(path)
     rot, root, notes = bvh.local_rotations()
+    label = f"BVH, {bvh.num_frames} frames at {bvh.fps:.4g} fps"
     source = SourceMotion(bvh.names, bvh.parents, bvh.rest_positions(), rot, root, bvh.fps,
-                          notes, source=f"BVH, {bvh.num_frames} frames at {bvh.fps:.4g} fps")  # fmt: skip
+                          notes, source=label)  # fmt: skip
     return resample(source, fps)
 
 
@@ -78,14 +79,16 @@ def body_for(
 
             subject = Subject.open(like)
             if subject.body_model != body:
-                raise XAvatarError(f"--like {like}: the subject uses {subject.body_model}, not {body}")
+                raise XAvatarError(
+                    f"--like {like}: the subject uses {subject.body_model}, not {body}"
+                )
             shape, gender = subject.shape.tolist(), subject.gender
         source = str(like)
     kwargs = {"gender": gender if gender in ("male", "female") else "neutral"}
     if body != "smplx":
         kwargs = {}
-    model = create_body_model(body, body_model_dir,
-                              shape=None if shape is None else torch.tensor(shape), **kwargs)  # fmt: skip
+    shape_t = None if shape is None else torch.tensor(shape)
+    model = create_body_model(body, body_model_dir, shape=shape_t, **kwargs)
     return model, {"name": body, "shape": model.subject_shape[0].tolist(), "like": source,
                    "gender": kwargs.get("gender", "neutral")}  # fmt: skip
 

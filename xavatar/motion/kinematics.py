@@ -8,6 +8,8 @@ root joint sits at ``root`` (T, 3).  A BVH joint's Euler channels are exactly su
 rotations (its rest frames are the world axes).
 """
 
+from functools import lru_cache
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -49,11 +51,46 @@ def matrix_to_euler(order: str, rotation: np.ndarray) -> np.ndarray:
     return angles.reshape(*rotation.shape[:-2], 3)
 
 
+@lru_cache(maxsize=16)
+def _levels(parents: tuple[int, ...]) -> list[tuple[Tensor, Tensor]]:
+    """Joints grouped by depth below the root: [(joint indices, their parents)] per level."""
+    depth = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError("parents must come before their children")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    out = []
+    for d in range(1, max(depth) + 1):
+        idx = [j for j in range(len(parents)) if depth[j] == d]
+        out.append((torch.tensor(idx), torch.tensor([parents[j] for j in idx])))
+    return out
+
+
 def forward_kinematics(
     rotations: Tensor, rest: Tensor, parents: list[int], root: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Local rotations (T, J, 3, 3), rest joints (J, 3), root positions (T, 3) → global
-    rotations (T, J, 3, 3) and joint positions (T, J, 3)."""
+    rotations (T, J, 3, 3) and joint positions (T, J, 3).  One batched step per tree level
+    (differentiable); :func:`forward_kinematics_reference` is the per-joint loop."""
+    roots = [j for j, p in enumerate(parents) if p < 0]
+    if roots != [0]:
+        raise ValueError("forward_kinematics needs joint 0 as the only root")
+    glob = rotations.clone()
+    pos = rest.to(root).expand(rotations.shape[0], -1, -1).clone()
+    pos[:, 0] = root
+    for idx, par in _levels(tuple(parents)):
+        g_par = glob[:, par]
+        offset = (rest[idx] - rest[par]).to(root)
+        pos[:, idx] = pos[:, par] + (g_par @ offset.unsqueeze(-1)).squeeze(-1)
+        glob[:, idx] = g_par @ rotations[:, idx]
+    return glob, pos
+
+
+def forward_kinematics_loop(
+    rotations: Tensor, rest: Tensor, parents: list[int], root: Tensor
+) -> tuple[Tensor, Tensor]:
+    """:func:`forward_kinematics` one joint at a time (differentiable; the reference of the
+    joint fit's benchmark)."""
     glob: list[Tensor] = []
     pos: list[Tensor] = []
     for j, p in enumerate(parents):
@@ -62,7 +99,7 @@ def forward_kinematics(
             pos.append(root)
         else:
             glob.append(glob[p] @ rotations[:, j])
-            pos.append(pos[p] + glob[p] @ (rest[j] - rest[p]))
+            pos.append(pos[p] + (glob[p] @ (rest[j] - rest[p]).to(root).unsqueeze(-1))[..., 0])
     return torch.stack(glob, 1), torch.stack(pos, 1)
 
 

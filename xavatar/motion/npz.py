@@ -58,7 +58,9 @@ def _load(path: Path) -> dict:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
     except ValueError as exc:
-        raise DataError(f"{path}: holds pickled objects, which xavatar does not load ({exc})")
+        raise DataError(
+            f"{path}: holds pickled objects, which xavatar does not load ({exc})"
+        ) from None
     except Exception as exc:
         raise DataError(f"{path} is not a readable .npz ({exc})") from exc
 
@@ -71,7 +73,9 @@ def _float(path: Path, data: dict, key: str, shape: tuple) -> np.ndarray:
     except (TypeError, ValueError):
         raise DataError(f"{path}: {key} is not numeric") from None
     want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
+    ):
         raise DataError(f"{path}: {key} must have shape {want}, got {a.shape}")
     if not np.isfinite(a).all():
         raise DataError(f"{path}: {key} contains NaN/inf")

@@ -27,6 +27,7 @@ from xavatar.errors import DataError
 from xavatar.motion.kinematics import (
     body_rotations,
     forward_kinematics,
+    forward_kinematics_reference,
     params_from_rotations,
     rest_joints,
     to_axis_angle,
@@ -146,10 +147,13 @@ def _descendant_pairs(parents: list[int], pairs_by_bone: dict[int, int]) -> dict
 
 
 def retarget(
-    source: SourceMotion, body: BodyModel, mapping: Mapping | None = None
+    source: SourceMotion, body: BodyModel, mapping: Mapping | None = None, reference: bool = False
 ) -> tuple[BodyParams, dict]:
     """Transfer ``source`` onto ``body`` (its shape as built); returns BodyParams (T frames,
-    zero expression) and a report (family, mapped joints, scale, per-joint errors in mm)."""
+    zero expression) and a report (family, mapped joints, scale, per-joint errors in mm).
+
+    ``reference``: compute every frame and joint one at a time in numpy (the slow, obviously
+    correct path that tests and benchmarks compare the batched one against)."""
     mapping = mapping or build_mapping(source, body)
     slots = {s: i for i, _, s in mapping.pairs}
     if mapping.family == body.name:
@@ -161,7 +165,11 @@ def retarget(
     rest_s = source.rest @ c.T
     rot_s = torch.from_numpy(c @ source.rotations @ c.T)
     root_s = torch.from_numpy(source.root @ c.T)
-    glob_s, pos_s = forward_kinematics(rot_s, torch.from_numpy(rest_s), source.parents, root_s)
+    if reference:
+        g, p = forward_kinematics_reference(rot_s.numpy(), rest_s, source.parents, root_s.numpy())
+        glob_s, pos_s = torch.from_numpy(g), torch.from_numpy(p)
+    else:
+        glob_s, pos_s = forward_kinematics(rot_s, torch.from_numpy(rest_s), source.parents, root_s)
     rest_t = rest_joints(body).numpy()
     src_of = {t: s for s, t, _ in mapping.pairs}
     bone_of_slot = {s: t for t, s in slot_of_bone.items()}
@@ -204,6 +212,9 @@ def retarget(
             q[t] = _align(d_t, d_s)
 
     # 3. world rotations of the target
+    if reference:
+        return _retarget_reference(source, body, mapping, q, src_of, glob_s.numpy(),
+                                   pos_s.numpy(), rest_s, rest_t, slots)  # fmt: skip
     n_frames = rot_s.shape[0]
     eye = torch.eye(3, dtype=torch.float64).expand(n_frames, 3, 3)
     glob_t: list[torch.Tensor] = []
@@ -235,7 +246,7 @@ def retarget(
     # report: joint errors against the scaled source positions
     pos_t = at_origin + root_t[:, None]
     errors = {}
-    for s, t, slot in mapping.pairs:
+    for s, t, _ in mapping.pairs:
         e = (pos_t[:, t] - ratio * pos_s[:, s]).norm(dim=-1) * 1000
         errors[source.names[s]] = round(float(e.mean()), 2)
     report = {
@@ -253,6 +264,33 @@ def retarget(
     report["target_positions"] = pos_t
     report["pairs"] = mapping.pairs
     return params, report
+
+
+def _retarget_reference(source, body, mapping, q, src_of, glob_s, pos_s, rest_s, rest_t, slots):
+    """Steps 3–4 of :func:`retarget`, one frame and one bone at a time."""
+    slots_t = _target_slots(body)
+    ratio = _leg_length(rest_t, slots_t) / _leg_length(rest_s, slots)
+    n, j = glob_s.shape[0], body.num_bones
+    local = np.zeros((n, j, 3, 3))
+    transl = np.zeros((n, 3))
+    for f in range(n):
+        glob = np.zeros((j, 3, 3))
+        for t, p in enumerate(body.parents):
+            parent = glob[p] if p >= 0 else np.eye(3)
+            if t in src_of:
+                glob[t] = glob_s[f, src_of[t]] @ q[t]
+            elif t in mapping.extra:
+                glob[t] = glob_s[f, src_of[mapping.extra[t]]] @ q[mapping.extra[t]]
+            else:
+                glob[t] = parent
+            local[f, t] = parent.T @ glob[t]
+        _, pos = forward_kinematics_reference(local[f : f + 1], rest_t, body.parents,
+                                              np.zeros((1, 3)))  # fmt: skip
+        hip_t = 0.5 * (pos[0, slots_t["left_hip"]] + pos[0, slots_t["right_hip"]])
+        hip_s = 0.5 * (pos_s[f, slots["left_hip"]] + pos_s[f, slots["right_hip"]])
+        transl[f] = ratio * hip_s - hip_t - rest_t[0]
+    aa = to_axis_angle(torch.from_numpy(local)).float()
+    return params_from_rotations(body, aa, torch.from_numpy(transl).float()), {"scale": ratio}
 
 
 def _own_slots(body: BodyModel, bone_slots: dict[str, int]) -> dict[str, int]:

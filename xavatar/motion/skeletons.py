@@ -91,20 +91,34 @@ _ANNY_FINGER = {"thumb": 1, "index": 2, "middle": 3, "ring": 4, "pinky": 5}
 #: further bones take the same world rotation (Anny's five toes follow ToeBase).
 TARGET_BONES: dict[str, dict[str, tuple[str, ...]]] = {
     "anny": {
-        "pelvis": ("root",), "lower_back": ("spine05",), "spine1": ("spine04",),
-        "spine2": ("spine02",), "spine3": ("spine01",), "neck": ("neck01",),
-        "neck_upper": ("neck02",), "head": ("head",), "jaw": ("jaw",),
-        "left_eye_smplhf": ("eye.L",), "right_eye_smplhf": ("eye.R",),
+        "pelvis": ("root",),
+        "lower_back": ("spine05",),
+        "spine1": ("spine04",),
+        "spine2": ("spine02",),
+        "spine3": ("spine01",),
+        "neck": ("neck01",),
+        "neck_upper": ("neck02",),
+        "head": ("head",),
+        "jaw": ("jaw",),
+        "left_eye_smplhf": ("eye.L",),
+        "right_eye_smplhf": ("eye.R",),
         **{
             f"{side}_{slot}": tuple(b.format(s=s) for b in bones)
             for side, s in (("left", "L"), ("right", "R"))
             for slot, bones in {
-                "hip": ("upperleg01.{s}",), "knee": ("lowerleg01.{s}",), "ankle": ("foot.{s}",),
+                "hip": ("upperleg01.{s}",),
+                "knee": ("lowerleg01.{s}",),
+                "ankle": ("foot.{s}",),
                 "foot": ("toe3-1.{s}", "toe1-1.{s}", "toe2-1.{s}", "toe4-1.{s}", "toe5-1.{s}"),
-                "collar": ("clavicle.{s}",), "shoulder": ("upperarm01.{s}",),
-                "elbow": ("lowerarm01.{s}",), "wrist": ("wrist.{s}",),
-                **{f"{f}{k}": (f"finger{n}-{k}.{{s}}",) for f, n in _ANNY_FINGER.items()
-                   for k in (1, 2, 3)},
+                "collar": ("clavicle.{s}",),
+                "shoulder": ("upperarm01.{s}",),
+                "elbow": ("lowerarm01.{s}",),
+                "wrist": ("wrist.{s}",),
+                **{
+                    f"{f}{k}": (f"finger{n}-{k}.{{s}}",)
+                    for f, n in _ANNY_FINGER.items()
+                    for k in (1, 2, 3)
+                },
             }.items()
         },
     },  # fmt: skip
