@@ -122,7 +122,7 @@ def animate(
     motion: Path,
     out: Path,
     resolution: int = 256,
-    mode: Literal["fast", "exact"] = "fast",
+    mode: Literal["track", "fast", "exact"] = "track",
     render: bool = False,
     video: bool = False,
     every: int = 1,
@@ -138,7 +138,10 @@ def animate(
             .npz, ARKit .csv; see xavatar motion import).
         out: output folder for the meshes (and PNG / MP4).
         resolution: marching-cubes resolution (multi-resolution from 32³).
-        mode: fast (forward-skin the canonical mesh) or exact (root finding on a posed grid).
+        mode: track (canonical surface extracted once per motion, then moved onto each frame's
+            iso-surface by Newton steps; re-extracted where that fails), fast (marching cubes
+            of the canonical surface every frame, then forward skinning: the reference for
+            track) or exact (root finding on a posed grid).
         render: also write a PNG render per frame.
         video: also write animation.mp4 (H.264, through imageio-ffmpeg).
         every: use every n-th frame (≥ 1).
@@ -191,7 +194,7 @@ def view(
     motion: Path | None = None,
     port: int = 8080,
     host: str = "127.0.0.1",
-    resolution: int = 64,
+    resolution: int = 48,
     device: str = "cpu",
 ) -> None:
     """Open runs in a browser viewer: pose with sliders, play a motion, compare side by side.
@@ -208,7 +211,8 @@ def view(
             it is a take with scans.
         port: port to serve on.
         host: address to serve on (0.0.0.0 opens it to the network).
-        resolution: marching-cubes resolution once a slider rests (half of it while dragging).
+        resolution: marching-cubes resolution once a slider rests (half of it, at least 32, while
+            dragging).
         device: cpu or cuda.
     """
     try:

@@ -50,3 +50,49 @@ def test_mesh_normals_give_the_reference_colours(anny_body):
     field_n, _ = avatar.normals_and_color(xc, cond, posed.bone_transforms, color=False)
     cos = np.sum(vertex_normals(xd, f) * field_n[0].detach().numpy(), axis=1)
     assert np.median(cos) > 0.97 and np.percentile(cos, 10) > 0.8, np.percentile(cos, [10, 50])
+
+
+def _surface_distance_mm(a_vertices, a_faces, b_vertices, b_faces):
+    """Symmetric mean vertex-to-surface distance (mm) between two meshes."""
+    import trimesh
+
+    ma = trimesh.Trimesh(a_vertices, a_faces, process=False)
+    mb = trimesh.Trimesh(b_vertices, b_faces, process=False)
+    d1 = trimesh.proximity.closest_point(mb, ma.vertices)[1]
+    d2 = trimesh.proximity.closest_point(ma, mb.vertices)[1]
+    return 500 * (d1.mean() + d2.mean())
+
+
+def test_tracked_surface_matches_per_frame_extraction(anny_body):
+    """Track mode (extract once, then Newton steps per frame) against per-frame marching cubes
+    (fast mode, the reference) over frames whose condition changes."""
+    from xavatar.methods import get_method
+    from xavatar.model.extract import SurfaceTracker
+
+    torch.manual_seed(0)
+    avatar = XAvatar(get_method("xavatar").config("quick").model, anny_body).eval()
+    with torch.no_grad():  # a residual that depends on the condition: the surface moves
+        for prm in avatar.shape_net.parameters():
+            prm.mul_(1.5)
+    p = anny_body.zero_params(3)
+    p.body_pose[1, :6] = 0.3
+    p.body_pose[2, :6] = 0.6
+    p.expression[2] = 0.8
+    with torch.no_grad():
+        posed, cond = anny_body(p), anny_body.condition(p)
+    tracker = SurfaceTracker(avatar, 64)
+    moved = []
+    for i in range(3):
+        args = (avatar, cond[i : i + 1], posed.bone_transforms[i : i + 1], 64)
+        v_ref, f_ref, _ = posed_mesh(*args, "fast")
+        v_trk, f_trk, _ = posed_mesh(*args, "track", tracker=tracker)
+        assert _surface_distance_mm(v_ref, f_ref, v_trk, f_trk) < 1.0
+        moved.append(tracker.vertices.clone())
+    assert tracker.extractions == 1  # tracked, not re-extracted
+    assert (moved[2] - moved[0]).norm(dim=-1).max() > 1e-3  # the surface did move
+    # a tracker that may not fail anywhere re-extracts instead
+    strict = SurfaceTracker(avatar, 64, tolerance=0.0, max_failures=0.0)
+    for i in range(2):
+        posed_mesh(avatar, cond[i : i + 1], posed.bone_transforms[i : i + 1], 64, "track",
+                   tracker=strict)  # fmt: skip
+    assert strict.extractions == 2

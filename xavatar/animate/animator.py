@@ -125,7 +125,7 @@ def animate(
     motion: str | Path,
     out: str | Path,
     resolution: int = 256,
-    mode: str = "fast",
+    mode: str = "track",
     render: bool = False,
     video: bool = False,
     every: int = 1,
@@ -137,8 +137,8 @@ def animate(
 
     Writes OUT/NNNN_def.ply per frame, with ``render`` OUT/NNNN.png and with ``video``
     OUT/animation.mp4; none of them replaces an existing file without ``force``."""
-    if mode not in ("fast", "exact"):
-        raise XAvatarError(f"unknown --mode {mode!r}; use fast or exact")
+    if mode not in ("track", "fast", "exact"):
+        raise XAvatarError(f"unknown --mode {mode!r}; use track, fast or exact")
     if resolution < 16:
         raise XAvatarError("--resolution must be ≥ 16")
     if every < 1:

@@ -124,7 +124,7 @@ class SurfaceTracker:
 
     def __init__(self, avatar: XAvatar, resolution: int, steps: int = 3,
                  tolerance: float = 1e-3, max_step: float = 0.01,
-                 max_failures: float = 0.002) -> None:  # fmt: skip
+                 max_failures: float = 0.005) -> None:  # fmt: skip
         self.avatar, self.resolution, self.steps = avatar, resolution, steps
         self.tolerance, self.max_step, self.max_failures = tolerance, max_step, max_failures
         self.vertices: Tensor | None = None  # (1, V, 3) canonical
@@ -157,8 +157,8 @@ class SurfaceTracker:
 
     def _newton(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
         """``steps`` Newton steps towards f = 0; returns the points and their estimated
-        distance |f| / |∇f| (m) to the iso-surface before the last step's update."""
-        distance = torch.full(x.shape[:-1], float("inf"), device=x.device)
+        distance |f| / |∇f| (m) to the iso-surface after the last step."""
+        norm = torch.ones(x.shape[:-1], device=x.device)
         for _ in range(self.steps):
             with torch.enable_grad():
                 xg = x.detach().requires_grad_(True)
@@ -168,6 +168,6 @@ class SurfaceTracker:
             step = (logit.detach() / norm2)[..., None] * grad
             length = step.norm(dim=-1, keepdim=True)
             step = step * (self.max_step / length.clamp_min(self.max_step))  # at most max_step
-            distance = logit.detach().abs() / norm2.sqrt()
-            x = x.detach() - step
-        return x, distance
+            x, norm = x.detach() - step, norm2.sqrt()
+        # one more forward pass (no gradient): how far from the surface the points ended up
+        return x, self.avatar.canonical_occupancy(x, cond).abs() / norm

@@ -33,7 +33,7 @@ from xavatar.viewer.sources import Entry, GroundTruth, frame_params, load_entrie
 
 log = logging.getLogger(__name__)
 #: Distance between avatars shown side by side (m).
-SPACING = 0.9
+SPACING = 1.1
 COLOR_MODES = ("texture", "part labels", "skinning weights")
 _PALETTE = np.array([PART_COLORS[PartLabel(i)] for i in range(len(PartLabel))], np.uint8)
 INSTALL_HINT = "the viewer needs viser: pip install xavatar[viewer]  (or pip install viser)"
@@ -72,7 +72,7 @@ class Viewer:
         motion: str | Path | None = None,
         host: str = "127.0.0.1",
         port: int = 8080,
-        resolution: int = 64,
+        resolution: int = 48,
         drag_resolution: int | None = None,
         settle: float = 0.35,
         device: str = "cpu",
@@ -224,7 +224,7 @@ class Viewer:
                 self._skeleton(k, e, params, offset)
                 self._label(f"/label{k}", e.label, mesh.vertices, offset)
             if self.ground_truth is not None:
-                self._gt_mesh()
+                bounds += self._gt_mesh()
             if bounds and not self._camera_set:
                 self._set_camera(np.array(bounds))
             self.last_update_seconds = time.perf_counter() - t0
@@ -257,7 +257,8 @@ class Viewer:
                         vertices[:, 2].mean()])  # fmt: skip
         self.server.scene.add_label(name, text, position=top + offset, anchor="bottom-center")
 
-    def _gt_mesh(self) -> None:
+    def _gt_mesh(self) -> list[np.ndarray]:
+        """Show the current frame's scan beside the avatars; → its bounds (offset applied)."""
         import trimesh
 
         gt = self.ground_truth.mesh(self.frame) if not self.canonical else None
@@ -265,12 +266,13 @@ class Viewer:
         if gt is None:
             self.server.scene.remove_by_name(name)
             self.server.scene.remove_by_name("/label_gt")
-            return
+            return []
         v, f, c = gt
         offset = self._offset(len(self.entries))
         tm = trimesh.Trimesh(v, f, vertex_colors=c, process=False)
         self.server.scene.add_mesh_trimesh(name, tm, position=offset)
         self._label("/label_gt", "ground truth", v, offset)
+        return [v.min(0) + offset, v.max(0) + offset]
 
     def _set_camera(self, bounds: np.ndarray) -> None:
         lo, hi = bounds.min(0), bounds.max(0)
@@ -297,12 +299,12 @@ class Viewer:
 
         files = {}
         with self._lock:
-            for e, mesh in zip(self.entries, self.meshes, strict=True):
+            for k, (e, mesh) in enumerate(zip(self.entries, self.meshes, strict=True)):
                 if mesh is None:
                     continue
                 tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=mesh.colors,
                                      process=False)  # fmt: skip
-                stem = e.run.name if len(self.entries) > 1 else "avatar"
+                stem = f"{k}_{e.run.name}" if len(self.entries) > 1 else "avatar"
                 name = f"{stem}_frame{self.frame:04d}.ply"
                 files[name] = tm.export(file_type="ply")
         if out is not None:
@@ -443,7 +445,7 @@ def view(
     motion: str | Path | None = None,
     host: str = "127.0.0.1",
     port: int = 8080,
-    resolution: int = 64,
+    resolution: int = 48,
     device: str = "cpu",
 ) -> None:
     """Serve the viewer until interrupted (the ``xavatar view`` command)."""

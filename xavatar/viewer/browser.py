@@ -36,7 +36,10 @@ def screenshot(
         )
     png = Path(png)
     png.unlink(missing_ok=True)
-    with tempfile.TemporaryDirectory(prefix="xavatar-chromium-") as profile:
+    # Chromium's helper processes may still write to the profile as it exits: clean up leniently.
+    with tempfile.TemporaryDirectory(
+        prefix="xavatar-chromium-", ignore_cleanup_errors=True
+    ) as profile:
         cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                "--no-first-run", "--disable-background-networking", "--disable-component-update",
                "--disable-sync", f"--user-data-dir={profile}", f"--screenshot={png}",

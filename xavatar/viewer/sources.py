@@ -98,10 +98,14 @@ def load_entries(
     shapes = {tuple(sorted(e.model.body.param_shapes.items())) for e in entries}
     if len(shapes) > 1:
         raise XAvatarError("these runs use different body models; view them one at a time")
-    labels = [e.label for e in entries]
-    for e in entries:
-        if labels.count(e.label) > 1:
-            e.label = f"{e.label} ({e.run.name})"
+    for attempt in (lambda e, k: e.run.name, lambda e, k: f"{e.run.parent.name}/{e.run.name}",
+                    lambda e, k: str(k + 1)):  # fmt: skip
+        labels = [e.label for e in entries]
+        if len(set(labels)) == len(labels):
+            break
+        for k, e in enumerate(entries):
+            if labels.count(e.label) > 1:
+                e.label = f"{e.label.split(' (')[0]} ({attempt(e, k)})"
     path = None
     if motion is not None:
         for e in entries:
