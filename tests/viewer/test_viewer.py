@@ -125,6 +125,14 @@ def test_gui_slider_updates_the_mesh_in_the_background(viewer):
     else:
         pytest.fail("the mesh did not change after a slider change")
     viewer.set(values={"left leg/knee bend": 0.0})
+    start = viewer.frame
+    viewer.playing = True  # the "play" checkbox
+    deadline = time.time() + 20
+    while viewer.frame == start and time.time() < deadline:
+        time.sleep(0.05)
+    viewer.playing = False
+    assert viewer.frame != start, "play did not advance the timeline"
+    time.sleep(0.5)  # let the last frame's update finish
 
 
 def test_toggles_colours_skeleton_ground_truth_and_export(viewer, tmp_path):
