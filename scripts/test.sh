@@ -6,4 +6,9 @@ bash scripts/setup.sh
 . .venv/bin/activate
 ruff check xavatar tests benchmarks
 command -v chromium >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium)
-python -m pytest -n 2 "$@"
+# the headless-browser test runs on its own: under two busy xdist workers Chromium's software
+# WebGL can take minutes to settle
+python -m pytest -n 2 -m "not browser" "$@"
+status=0
+python -m pytest -m browser "$@" || status=$?
+[ "$status" -eq 0 ] || [ "$status" -eq 5 ]  # 5: a selection without the browser test

@@ -207,3 +207,17 @@ def test_headless_chromium_shows_the_avatar(viewer, tmp_path):
     if os.environ.get("XAVATAR_SAVE_SCREENSHOT"):
         DOCS_IMAGE.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(png, DOCS_IMAGE)
+
+
+def test_video_export_of_the_motion_and_a_turntable(viewer, tmp_path):
+    import imageio.v3 as iio
+
+    motion = viewer.export_video(tmp_path, fps=5)
+    (name,) = motion
+    frames = iio.imread(tmp_path / name, index=None, plugin="FFMPEG")
+    assert frames.shape[0] == viewer.frames and frames.shape[-1] == 3
+    assert (frames < 250).any(axis=-1).mean() > 0.02  # the avatar, not only background
+    turn = viewer.export_video(tmp_path, turntable=True, views=6, fps=5)
+    frames = iio.imread(tmp_path / "turntable.mp4", index=None, plugin="FFMPEG")
+    assert list(turn) == ["turntable.mp4"] and frames.shape[0] == 6
+    assert not np.array_equal(frames[0], frames[3])  # it turned

@@ -54,6 +54,10 @@ SMPLX_TEMPLATE = np.array([
 
 
 def _load(path: Path) -> dict:
+    import zipfile
+
+    if not zipfile.is_zipfile(path):  # np.load would take any other file for a pickle
+        raise DataError(f"{path} is not a readable .npz (not a zip archive of arrays)")
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}

@@ -314,6 +314,66 @@ class Viewer:
                 (out / name).write_bytes(data)
         return files
 
+    def export_video(
+        self,
+        out: str | Path | None = None,
+        turntable: bool | None = None,
+        fps: int = 15,
+        views: int = 36,
+        size: tuple[int, int] = (256, 384),
+    ) -> dict[str, bytes]:
+        """An MP4 of every avatar side by side: the motion's frames in the current slider
+        state, or (``turntable``, the default without a motion) the current frame turning once
+        about the vertical axis in ``views`` steps.  Returns {file name: bytes}; written into
+        the folder ``out`` when given.  Rendered with xavatar's ray caster, as ``animate``."""
+        import tempfile
+
+        import trimesh
+
+        from xavatar.animate.animator import front_camera, write_video
+        from xavatar.render.raycast import render_mesh
+
+        turntable = self.frames == 0 if turntable is None else turntable
+        width, height = size
+        with self._lock:
+            saved = self.frame
+            try:
+                if turntable:
+                    shots = [[m for m in self.meshes if m is not None]] * views
+                else:
+                    shots = []
+                    for f in range(self.frames):
+                        self.frame = f
+                        shots.append([e.model.posed_meshes(self.params_of(k), self.resolution,
+                                                           "fast")(0)
+                                      for k, e in enumerate(self.entries)])  # fmt: skip
+            finally:
+                self.frame = saved
+        first = [trimesh.Trimesh(m.vertices, m.faces, process=False) for m in shots[0]]
+        cameras = [front_camera(m.bounds, width, height) for m in first]
+        images = []
+        for n, meshes in enumerate(shots):
+            tiles = []
+            for m, cam in zip(meshes, cameras, strict=True):
+                tm = trimesh.Trimesh(m.vertices, m.faces, vertex_colors=m.colors, process=False)
+                if turntable:
+                    center = first[len(tiles)].bounds.mean(0)
+                    turn = trimesh.transformations.rotation_matrix(2 * np.pi * n / views,
+                                                                   [0, 1, 0], center)  # fmt: skip
+                    tm.apply_transform(turn)
+                tiles.append(render_mesh(tm, cam, shading="lambert",
+                                         background=(255, 255, 255)).color)  # fmt: skip
+            images.append(np.concatenate(tiles, axis=1))
+        name = "turntable.mp4" if turntable else f"motion_{self.frames}frames.mp4"
+        with tempfile.TemporaryDirectory() as tmp:
+            write_video(Path(tmp) / name, images, fps=fps)
+            files = {name: (Path(tmp) / name).read_bytes()}
+        if out is not None:
+            out = Path(out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / name).write_bytes(files[name])
+        return files
+
     # ---- background work -----------------------------------------------------------------
     def request(self) -> None:
         """Ask the worker for an update (low resolution now, full once things rest)."""
@@ -414,6 +474,14 @@ class Viewer:
             @export.on_click
             def _(event) -> None:
                 for name, data in self.export_ply().items():
+                    target = event.client if event.client is not None else self.server
+                    target.send_file_download(name, data)
+
+            video = gui.add_button("export video (MP4)")
+
+            @video.on_click
+            def _(event) -> None:
+                for name, data in self.export_video().items():
                     target = event.client if event.client is not None else self.server
                     target.send_file_download(name, data)
 
