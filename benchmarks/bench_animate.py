@@ -63,6 +63,24 @@ def color_paths(run: Path, motion: Path) -> dict:
     return out
 
 
+def surface_distances(reference: Path, tracked: Path) -> dict:
+    """Per frame: symmetric mean and max vertex-to-surface distance (mm) between the meshes
+    of two animate outputs, and their component counts."""
+    import trimesh
+
+    out = {"mean": [], "max": [], "components": []}
+    for a_path in sorted(reference.glob("*_def.ply")):
+        a = trimesh.load(a_path, process=False)
+        b = trimesh.load(tracked / a_path.name, process=False)
+        d1 = trimesh.proximity.closest_point(b, a.vertices[::2])[1]
+        d2 = trimesh.proximity.closest_point(a, b.vertices[::2])[1]
+        out["mean"].append(float(500 * (d1.mean() + d2.mean())))
+        out["max"].append(float(1000 * max(d1.max(), d2.max())))
+        out["components"].append([len(a.split(only_watertight=False)),
+                                  len(b.split(only_watertight=False))])  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", type=Path)
@@ -84,7 +102,17 @@ def main() -> None:
             return per
 
         for res in (128, 256):
+            report[f"track_{res}_s_per_frame"] = timed("track", res)
             report[f"fast_{res}_s_per_frame"] = timed("fast", res)
+            report[f"ratio_fast_vs_track_{res}"] = (
+                report[f"fast_{res}_s_per_frame"] / report[f"track_{res}_s_per_frame"]
+            )
+            report[f"track_vs_fast_{res}_mm"] = surface_distances(tmp / f"fast{res}",
+                                                                  tmp / f"track{res}")  # fmt: skip
+            d, ratio = report[f"track_vs_fast_{res}_mm"], report[f"ratio_fast_vs_track_{res}"]
+            print(f"track vs fast (reference) at {res}³: {ratio:.1f}x"
+                  f" faster, mean distance {max(d['mean']):.3f} mm, max {max(d['max']):.1f} mm,"
+                  f" components {d['components']}")  # fmt: skip
         # the exact path (root finding for every grid query) is the faithful reference; it is
         # measured at 64³ because at 128³ it takes minutes per frame on a CPU
         report["fast_64_s_per_frame"] = timed("fast", 64)

@@ -156,18 +156,37 @@ class SurfaceTracker:
         self.extractions += 1
 
     def _newton(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
-        """``steps`` Newton steps towards f = 0; returns the points and their estimated
-        distance |f| / |∇f| (m) to the iso-surface after the last step."""
-        norm = torch.ones(x.shape[:-1], device=x.device)
+        """Up to ``steps`` Newton steps towards f = 0; returns the points (1, V, 3) and an upper
+        estimate of their distance |f| / |∇f| (m) to the iso-surface.
+
+        A point leaves the active set once its estimated distance before a step is below
+        ``tolerance / 10`` (that step only brings it closer), so later steps touch only the
+        few points still moving; the others keep that small estimate.
+        """
+        x = x.detach().clone()
+        distance = torch.full(x.shape[:-1], float("inf"), device=x.device)
+        active = torch.arange(x.shape[1], device=x.device)
         for _ in range(self.steps):
+            if active.numel() == 0:
+                break
             with torch.enable_grad():
-                xg = x.detach().requires_grad_(True)
+                xg = x[:, active].requires_grad_(True)
                 logit = self.avatar.canonical_occupancy(xg, cond)
                 grad = torch.autograd.grad(logit.sum(), xg)[0]
+            logit = logit.detach()
             norm2 = grad.pow(2).sum(-1).clamp_min(1e-12)
-            step = (logit.detach() / norm2)[..., None] * grad
+            step = (logit / norm2)[..., None] * grad
             length = step.norm(dim=-1, keepdim=True)
             step = step * (self.max_step / length.clamp_min(self.max_step))  # at most max_step
-            x, norm = x.detach() - step, norm2.sqrt()
-        # one more forward pass (no gradient): how far from the surface the points ended up
-        return x, self.avatar.canonical_occupancy(x, cond).abs() / norm
+            x[:, active] -= step
+            estimate = logit.abs() / norm2.sqrt()
+            distance[:, active] = estimate
+            active = active[estimate[0] >= self.tolerance / 10]
+        if active.numel():  # still moving after the last step: measure where they ended
+            xa = x[:, active]
+            with torch.enable_grad():
+                xg = xa.requires_grad_(True)
+                logit = self.avatar.canonical_occupancy(xg, cond)
+                grad = torch.autograd.grad(logit.sum(), xg)[0]
+            distance[:, active] = logit.detach().abs() / grad.norm(dim=-1).clamp_min(1e-6)
+        return x, distance
