@@ -299,17 +299,27 @@ def motion_export(
 MOTION_COMMANDS = {"import": motion_import, "export": motion_export}
 
 
-def _motion_command(argv: list[str]) -> None:
+def _subcommand(group: str, kind: str, choices: dict[str, str], argv: list[str]) -> str | None:
+    """The chosen member of a command group (``xavatar motion import``, ``xavatar baseline
+    snarf``); None after printing the group's usage for ``--help``.  ``choices``: name → one
+    line; no name at all is a usage error (exit 2), an unknown one a one-line error."""
     if not argv or argv[0] in ("-h", "--help"):
-        lines = "\n".join(f"  {n:<7} {_summary(f)}" for n, f in MOTION_COMMANDS.items())
-        print(f"usage: xavatar motion {{import,export}} [OPTIONS]\n\n{lines}")  # noqa: T201
+        width = max(map(len, choices))
+        lines = "\n".join(f"  {n:<{width}}  {text}" for n, text in choices.items())
+        print(f"usage: xavatar {group} {{{','.join(choices)}}} [OPTIONS]\n\n{lines}")  # noqa: T201
         if not argv:
             raise SystemExit(2)
-        return
-    if argv[0] not in MOTION_COMMANDS:
-        raise XAvatarError(f"unknown motion command {argv[0]!r}; choose from import, export")
-    fn = MOTION_COMMANDS[argv[0]]
-    _parse(fn, argv[1:], f"xavatar motion {argv[0]}")
+        return None
+    if argv[0] not in choices:
+        raise XAvatarError(f"unknown {kind} {argv[0]!r}; choose from {', '.join(choices)}")
+    return argv[0]
+
+
+def _motion_command(argv: list[str]) -> None:
+    choices = {n: _summary(f) for n, f in MOTION_COMMANDS.items()}
+    name = _subcommand("motion", "motion command", choices, argv)
+    if name is not None:
+        _parse(MOTION_COMMANDS[name], argv[1:], f"xavatar motion {name}")
 
 
 def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
@@ -423,17 +433,12 @@ def _dispatch(argv: list[str]) -> None:
     if cmd == "train":
         _fit_command("xavatar", rest, "xavatar train")
     elif cmd == "baseline":
-        if not rest or rest[0] in ("-h", "--help"):
-            from xavatar.methods import get_method
+        from xavatar.methods import get_method
 
-            names = "\n".join(f"  {n:<8} {get_method(n).description}" for n in BASELINES)
-            print(f"usage: xavatar baseline {{{','.join(BASELINES)}}} [OPTIONS]\n\n{names}")  # noqa: T201
-            if not rest:
-                raise SystemExit(2)
-            return
-        if rest[0] not in BASELINES:
-            raise XAvatarError(f"unknown baseline {rest[0]!r}; choose from {', '.join(BASELINES)}")
-        _fit_command(rest[0], rest[1:], f"xavatar baseline {rest[0]}")
+        choices = {n: get_method(n).description for n in BASELINES}
+        name = _subcommand("baseline", "baseline", choices, rest)
+        if name is not None:
+            _fit_command(name, rest[1:], f"xavatar baseline {name}")
     elif cmd == "motion":
         _motion_command(rest)
     elif cmd in FUNCTIONS:

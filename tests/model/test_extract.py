@@ -36,14 +36,9 @@ def test_mesh_normals_give_the_reference_colours(anny_body):
     diff = np.abs(c_mesh.astype(float) - c_field.astype(float)).mean(1)
     assert diff.mean() < 3.0 and np.percentile(diff, 90) < 8.0, (diff.mean(), diff.max())
     # the normals themselves: the skinned mesh's vertex normals vs −J⁻ᵀ∇f at its vertices
-    from xavatar.model.meshing import extract_mesh, largest_component
+    from xavatar.model.extract import canonical_surface
 
-    def canonical(x):
-        return avatar.canonical_occupancy(x[None], cond)[0]
-
-    with torch.no_grad():
-        v, f, _ = extract_mesh(canonical, avatar.bbox_min.numpy(), avatar.bbox_max.numpy(), 48)
-    v, f = largest_component(v, f)
+    v, f = canonical_surface(avatar, cond, 48)
     xc = torch.from_numpy(v)[None]
     with torch.no_grad():
         xd = avatar.deformer.forward_skinning(xc, posed.bone_transforms)[0].numpy()

@@ -237,6 +237,8 @@ class SMPLXBody(BodyModel):
 
         path = find_smplx_file(body_model_dir, gender)
         arrays = load_smplx_arrays(path)
+        # safe: smplx re-reads the file with pickle / allow_pickle=True, but load_smplx_arrays
+        # has just vetted every pickle in it with the restricted unpickler (xavatar.safeload)
         try:
             with contextlib.redirect_stdout(io.StringIO()):  # smplx prints warnings to stdout
                 self._smplx = smplx.SMPLX(

@@ -58,13 +58,7 @@ def posed_mesh(
         v = xc[0].cpu().numpy()
         xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
     elif mode == "fast":
-
-        def canonical(x: Tensor) -> Tensor:
-            return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
-
-        lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
-        v, f, _ = extract_mesh(canonical, lo, hi, resolution)
-        v, f = largest_component(v, f)
+        v, f = canonical_surface(avatar, cond, resolution)
         xc = torch.from_numpy(v)[None].to(dev)
         xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
     elif mode == "exact":
@@ -96,6 +90,22 @@ def posed_mesh(
             rgb.append(c[0].detach().cpu().numpy())
         colors = (np.clip(np.concatenate(rgb), 0, 1) * 255).astype(np.uint8)
     return xd, f, colors
+
+
+@torch.no_grad()
+def canonical_surface(
+    avatar: XAvatar, cond: Tensor, resolution: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The largest component of the canonical iso-surface for cond (1, C): multi-resolution
+    marching cubes in the avatar's box → vertices (V, 3) float, faces (F, 3) int."""
+    dev = avatar.bbox_min.device
+
+    def canonical(x: Tensor) -> Tensor:
+        return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
+
+    lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
+    v, f, _ = extract_mesh(canonical, lo, hi, resolution)
+    return largest_component(v, f)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -143,16 +153,8 @@ class SurfaceTracker:
         return self.vertices, self.faces
 
     def _extract(self, cond: Tensor) -> None:
-        avatar = self.avatar
-        dev = avatar.bbox_min.device
-
-        def canonical(x: Tensor) -> Tensor:
-            return avatar.canonical_occupancy(x[None].to(dev), cond)[0]
-
-        lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
-        v, f, _ = extract_mesh(canonical, lo, hi, self.resolution)
-        v, f = largest_component(v, f)
-        self.vertices, self.faces = torch.from_numpy(v)[None].to(dev), f
+        v, f = canonical_surface(self.avatar, cond, self.resolution)
+        self.vertices, self.faces = torch.from_numpy(v)[None].to(self.avatar.bbox_min.device), f
         self.extractions += 1
 
     def _newton(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:

@@ -456,10 +456,9 @@ def fit_neural(
     trainer = Trainer(out, record, config, device, resume, rank, distributed)
     with _determinism(config.train.deterministic):
         trainer.setup(body_model, subject)
-    if resume and steps != trainer.start_step and rank == 0:
-        record.config = asdict(replace(config, train=replace(config.train, steps=steps)))
-        write_run_record(out, record)
-    with _determinism(config.train.deterministic):
+        if resume and steps != trainer.start_step and rank == 0:
+            record.config = asdict(replace(config, train=replace(config.train, steps=steps)))
+            write_run_record(out, record)
         return trainer.fit(steps)
 
 

@@ -443,6 +443,16 @@ class Viewer:
 
         handle.on_update(callback)
 
+    def _download_button(self, label: str, files) -> None:
+        """A button that sends ``files()`` ({name: bytes}) to the clicking browser."""
+        button = self.server.gui.add_button(label)
+
+        @button.on_click
+        def _(event) -> None:
+            for name, data in files().items():
+                target = event.client if event.client is not None else self.server
+                target.send_file_download(name, data)
+
     def _build_gui(self) -> None:
         gui = self.server.gui
         names = ", ".join(e.label for e in self.entries)
@@ -469,21 +479,8 @@ class Viewer:
             self._on(bone, lambda v: setattr(self, "bone", str(v)))
             self._handles.update(skeleton=skeleton, canonical=canonical, color_mode=color,
                                  bone=bone)  # fmt: skip
-            export = gui.add_button("export frame (PLY)")
-
-            @export.on_click
-            def _(event) -> None:
-                for name, data in self.export_ply().items():
-                    target = event.client if event.client is not None else self.server
-                    target.send_file_download(name, data)
-
-            video = gui.add_button("export video (MP4)")
-
-            @video.on_click
-            def _(event) -> None:
-                for name, data in self.export_video().items():
-                    target = event.client if event.client is not None else self.server
-                    target.send_file_download(name, data)
+            self._download_button("export frame (PLY)", self.export_ply)
+            self._download_button("export video (MP4)", self.export_video)
 
             reset = gui.add_button("reset pose")
 
