@@ -14,6 +14,7 @@ python -m pip install --quiet --upgrade pip
 if ! python -c "import torch" 2>/dev/null; then
   python -m pip install --quiet "${XAVATAR_TORCH:-torch==2.13.0}"
 fi
-python -m pip install --quiet -e ".[test]"
+# register: mediapipe 0.10.21 for `xavatar register`'s landmark detector (pins numpy<2)
+python -m pip install --quiet -e ".[test,register]"
 # Build the open Anny body model once (~50 s, ~2 GB RAM the first time; cached afterwards).
 python -c "from xavatar.body.anny_backend import ensure_anny_model_file as f; print('anny model:', f())"

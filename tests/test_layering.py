@@ -10,7 +10,7 @@ LAYERS = {  # package → layer; a module may import its own package and lower l
     "errors": 0,
     "validate": 1, "io": 1, "safeload": 1, "progress": 1,
     "body": 2,
-    "render": 3, "model": 3,
+    "render": 3, "model": 3, "fitting": 3,
     "data": 4, "run": 4,
     "train": 5, "register": 5, "motion": 5,
     "methods": 6,

@@ -16,3 +16,11 @@ class BodyModelError(XAvatarError):
 
 class DataError(XAvatarError):
     """A dataset folder or file that does not match the expected layout."""
+
+
+class MissingDependencyError(XAvatarError):
+    """An optional dependency (an extra such as ``xavatar[register]``) is not installed."""
+
+
+class RegistrationError(XAvatarError):
+    """Invalid input to scan registration (images, detections, scans, cameras)."""

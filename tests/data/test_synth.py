@@ -6,6 +6,7 @@ import torch
 import trimesh
 
 from xavatar.body import PartLabel, create_body_model
+from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
 from xavatar.data.params import read_take_params
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.subject import synthesize_subject
@@ -134,6 +135,55 @@ def test_noise_and_holes_options(tmp_path, anny_body):
     assert not trimesh.Trimesh(scan.vertices, scan.faces).is_watertight
 
 
+def test_pose_noise_perturbs_the_registration_only(tmp_path, anny_body):
+    """--pose-noise-deg D: the rotation between each true and noisy body / finger / jaw joint
+    has per-axis std D (root, eyes, translation untouched), --expression-noise S adds std S to
+    the facial actions; the scans are byte-identical to the noise-free subject of the same seed
+    and true_params/ holds exactly that subject's registration."""
+    from xavatar.cli import main
+    from xavatar.data.params import anny_sizes, params_from_dicts
+    from xavatar.data.synth.noise import NOISY_ROTATIONS
+    from xavatar.data.xhumans import read_params_pkl
+
+    common = ["--minimal", "--train-takes", "2", "--test-takes", "1", "--frames", "4",
+              "--test-frames", "2", "--atlas-size", "32", "--seed", "5"]  # fmt: skip
+    clean, noisy = tmp_path / "clean", tmp_path / "noisy"
+    assert main(["synth", "--out", str(clean), *common]) == 0
+    assert main(["synth", "--out", str(noisy), *common, "--pose-noise-deg", "2",
+                 "--expression-noise", "0.05"]) == 0  # fmt: skip
+    for f in sorted(clean.rglob("meshes_pkl/*.pkl")):
+        assert f.read_bytes() == (noisy / f.relative_to(clean)).read_bytes(), f
+    assert not (clean / "train/Take1/true_params").exists()
+    s = Subject.open(noisy)
+    body = create_body_model("anny", shape=torch.as_tensor(s.shape))
+    sizes = anny_sizes(body)
+    rel, expr = [], []
+    for take in s.takes["train"] + s.takes["test"]:
+        reg = read_take_params(take, body)
+        for f in take.frames:  # true_params/ = the clean subject's ANNY/, byte for byte
+            name = take.params_file(f).name
+            clean_file = clean / take.split / take.name / "ANNY" / name
+            assert (take.path / "true_params" / name).read_bytes() == clean_file.read_bytes()
+        files = [take.path / "true_params" / take.params_file(f).name for f in take.frames]
+        true = params_from_dicts([read_params_pkl(f, sizes) for f in files], body)
+        for k in ("global_orient", "transl", "eye_pose"):
+            assert torch.equal(getattr(reg, k), getattr(true, k)), k
+        for k in NOISY_ROTATIONS:
+            r_noisy = axis_angle_to_matrix(getattr(reg, k).view(-1, 3).double())
+            r_true = axis_angle_to_matrix(getattr(true, k).view(-1, 3).double())
+            rel.append(matrix_to_axis_angle(r_noisy @ r_true.mT))
+        expr.append(reg.expression - true.expression)
+        # the registration mesh is the body posed with the noisy parameters
+        ply = trimesh.load(take.registration_ply(take.frames[0]), process=False)
+        posed = body(reg[0]).vertices[0].detach().numpy()
+        assert np.abs(np.asarray(ply.vertices) - posed).max() < 1e-5
+    rel = torch.cat(rel)  # (frames × 102 joints, 3)
+    assert rel.shape[0] == 10 * (63 + 2 * 19 + 1)
+    assert float(rel.std().rad2deg()) == pytest.approx(2.0, rel=0.06)
+    assert float(rel.mean().rad2deg()) == pytest.approx(0.0, abs=0.1)
+    assert float(torch.cat(expr).std()) == pytest.approx(0.05, rel=0.1)
+
+
 def test_synth_refuses_non_empty_folder_and_bad_options(tmp_path):
     (tmp_path / "mine.txt").write_text("keep")
     with pytest.raises(XAvatarError, match="not empty"):
@@ -143,6 +193,8 @@ def test_synth_refuses_non_empty_folder_and_bad_options(tmp_path):
         synthesize_subject(tmp_path / "x", SynthConfig(train_takes=9))
     with pytest.raises(XAvatarError, match="phenotype"):
         synthesize_subject(tmp_path / "y", SynthConfig(phenotype=(2, 0, 0, 0, 0, 0)))
+    with pytest.raises(XAvatarError, match="pose-noise-deg"):
+        synthesize_subject(tmp_path / "z", SynthConfig(pose_noise_deg=-1))
 
 
 def test_synth_force_replaces_the_earlier_subject_whole(tmp_path, anny_body):

@@ -138,3 +138,19 @@ def z_up_to_y_up(params: BodyParams, body: BodyModel) -> BodyParams:
     params.global_orient = matrix_to_axis_angle(rx @ root)
     params.transl = (pelvis + params.transl) @ rx.T - pelvis
     return params
+
+
+def params_to_file_dicts(params: BodyParams, body: BodyModel) -> list[dict[str, np.ndarray]]:
+    """BodyParams (B frames) → per-frame dicts in the layout of the body model's parameter
+    files: our Anny fields, or X-Humans SMPL-X keys (split eyes, the model's betas)."""
+    if body.name == "anny":
+        return params_to_dicts(params)
+    a = {k: v.detach().cpu().numpy() for k, v in params.as_dict().items() if v is not None}
+    betas = body.subject_shape[0].detach().cpu().numpy()
+    return [{
+        "global_orient": a["global_orient"][i], "transl": a["transl"][i],
+        "body_pose": a["body_pose"][i], "left_hand_pose": a["left_hand_pose"][i],
+        "right_hand_pose": a["right_hand_pose"][i], "jaw_pose": a["jaw_pose"][i],
+        "leye_pose": a["eye_pose"][i, :3], "reye_pose": a["eye_pose"][i, 3:],
+        "expression": a["expression"][i], "betas": betas,
+    } for i in range(params.batch_size)]  # fmt: skip

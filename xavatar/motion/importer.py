@@ -121,28 +121,51 @@ def motion_params(
     else:
         raise DataError(f"{path}: unknown motion format {path.suffix!r} (use .bvh, .npz or .csv)")
     if face is not None:
-        if body.name != "anny":
-            raise XAvatarError(
-                "ARKit face curves onto SMPL-X expressions are not implemented yet; "
-                "use --body anny (its 52 facial actions are the ARKit set)"
-            )
-        curves, face_fps, missing = read_arkit_csv(face, body.expression_labels, out_fps)
-        if params is None:
-            params = body.zero_params(len(curves))
-            params.transl[:] = 0.0
-            out_fps = face_fps
-        n = params.batch_size
-        if len(curves) < n:  # hold the last face for the remaining body frames
-            curves = np.concatenate([curves, np.repeat(curves[-1:], n - len(curves), 0)])
-        params.expression = torch.from_numpy(curves[:n].copy()).to(params.body_pose)
-        report["face"] = {"file": str(face), "frames": len(curves), "fps": face_fps,
-                          "actions_missing": missing}  # fmt: skip
+        params, report, out_fps = _merge_face(face, body, params, report, out_fps)
     body.check_magnitudes(params)
     report["frames"] = params.batch_size
     report["fps"] = out_fps
     report["seconds"] = round(time.perf_counter() - start, 3)
     report["seconds_per_frame"] = report["seconds"] / max(params.batch_size, 1)
     return params, report
+
+
+def _merge_face(
+    face: str | Path, body: BodyModel, params: BodyParams | None, report: dict, fps: float | None
+) -> tuple[BodyParams, dict, float | None]:
+    """ARKit curves of ``face`` onto ``params`` (a rest body when None): Anny's 52 facial
+    actions one to one; SMPL-X expression, jaw and eye poses through the least-squares map of
+    :mod:`xavatar.motion.arkit_smplx` (which then replace those of the body motion)."""
+    face_map = None
+    if body.name == "anny":
+        labels = body.expression_labels
+    else:
+        from xavatar.motion.arkit_smplx import smplx_face_map
+
+        face_map = smplx_face_map(body)
+        labels = face_map.labels
+    curves, face_fps, missing = read_arkit_csv(face, labels, fps)
+    if params is None:
+        params = body.zero_params(len(curves))
+        params.transl[:] = 0.0
+        fps = face_fps
+    n = params.batch_size
+    if len(curves) < n:  # hold the last face for the remaining body frames
+        curves = np.concatenate([curves, np.repeat(curves[-1:], n - len(curves), 0)])
+    curves = curves[:n]
+    entry = {"file": str(face), "frames": len(curves), "fps": face_fps, "actions_missing": missing}
+    if face_map is None:
+        params.expression = torch.from_numpy(curves.copy()).to(params.body_pose)
+    else:
+        expression, jaw, eyes = face_map.apply(curves)
+        low, high = body.expression_range
+        clipped = int(((expression < low) | (expression > high)).sum())
+        params.expression = torch.from_numpy(np.clip(expression, low, high)).to(params.body_pose)
+        params.jaw_pose = torch.from_numpy(jaw).to(params.body_pose)
+        params.eye_pose = torch.from_numpy(eyes).to(params.body_pose)
+        entry["smplx"] = {**face_map.report(), "expression_values_clipped": clipped}
+    report["face"] = entry
+    return params, report, fps
 
 
 def _clean(report: dict) -> dict:

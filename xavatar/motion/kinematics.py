@@ -8,14 +8,19 @@ root joint sits at ``root`` (T, 3).  A BVH joint's Euler channels are exactly su
 rotations (its rest frames are the world axes).
 """
 
-from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from xavatar.body.base import BodyModel, BodyParams
 from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
+from xavatar.body.pose import (  # noqa: F401  (re-exported: motion code imports them from here)
+    _levels,
+    body_rotations,
+    forward_kinematics,
+    params_from_rotations,
+    rest_joints,
+)
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
@@ -49,41 +54,6 @@ def matrix_to_euler(order: str, rotation: np.ndarray) -> np.ndarray:
     flat = rotation.reshape(-1, 3, 3)
     angles = Rotation.from_matrix(flat).as_euler(order.upper(), degrees=True)
     return angles.reshape(*rotation.shape[:-2], 3)
-
-
-@lru_cache(maxsize=16)
-def _levels(parents: tuple[int, ...]) -> list[tuple[Tensor, Tensor]]:
-    """Joints grouped by depth below the root: [(joint indices, their parents)] per level."""
-    depth = []
-    for j, p in enumerate(parents):
-        if p >= j:
-            raise ValueError("parents must come before their children")
-        depth.append(0 if p < 0 else depth[p] + 1)
-    out = []
-    for d in range(1, max(depth) + 1):
-        idx = [j for j in range(len(parents)) if depth[j] == d]
-        out.append((torch.tensor(idx), torch.tensor([parents[j] for j in idx])))
-    return out
-
-
-def forward_kinematics(
-    rotations: Tensor, rest: Tensor, parents: list[int], root: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Local rotations (T, J, 3, 3), rest joints (J, 3), root positions (T, 3) → global
-    rotations (T, J, 3, 3) and joint positions (T, J, 3).  One batched step per tree level
-    (differentiable); :func:`forward_kinematics_reference` is the per-joint loop."""
-    roots = [j for j, p in enumerate(parents) if p < 0]
-    if roots != [0]:
-        raise ValueError("forward_kinematics needs joint 0 as the only root")
-    glob = rotations.clone()
-    pos = rest.to(root).expand(rotations.shape[0], -1, -1).clone()
-    pos[:, 0] = root
-    for idx, par in _levels(tuple(parents)):
-        g_par = glob[:, par]
-        offset = (rest[idx] - rest[par]).to(root)
-        pos[:, idx] = pos[:, par] + (g_par @ offset.unsqueeze(-1)).squeeze(-1)
-        glob[:, idx] = g_par @ rotations[:, idx]
-    return glob, pos
 
 
 def forward_kinematics_loop(
@@ -178,59 +148,6 @@ def resample_linear(values: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 
 # ---- body models as kinematic trees -----------------------------------------------------------
-
-
-def body_rotations(body: BodyModel, params: BodyParams) -> Tensor:
-    """Per-bone *absolute* local axis-angle (B, J, 3) of ``params`` (SMPL-X hand poses have
-    the hand mean added back, so zero is the flat hand of the model's rest skeleton)."""
-    if body.name == "anny":
-        return body.local_rotations(params)
-    b = params.batch_size
-    mean = body.hands_mean.to(params.left_hand_pose)
-    return torch.cat([
-        params.global_orient.view(b, 1, 3), params.body_pose.view(b, -1, 3),
-        params.jaw_pose.view(b, 1, 3), params.eye_pose.view(b, 2, 3),
-        (params.left_hand_pose + mean[:45]).view(b, -1, 3),
-        (params.right_hand_pose + mean[45:]).view(b, -1, 3),
-    ], dim=1)  # fmt: skip
-
-
-def params_from_rotations(
-    body: BodyModel, rotations: Tensor, transl: Tensor, expression: Tensor | None = None
-) -> BodyParams:
-    """Inverse of :func:`body_rotations`: per-bone absolute axis-angle (B, J, 3) and
-    translation (B, 3) → BodyParams (zero expression unless given)."""
-    b = rotations.shape[0]
-    p = body.zero_params(b)
-    rotations = rotations.to(p.body_pose)
-    if body.name == "anny":
-        p.global_orient = rotations[:, 0].clone()
-        p.body_pose = rotations[:, body.body_bones].reshape(b, -1).clone()
-        p.left_hand_pose = rotations[:, body.left_hand_bones].reshape(b, -1).clone()
-        p.right_hand_pose = rotations[:, body.right_hand_bones].reshape(b, -1).clone()
-        p.jaw_pose = rotations[:, body.jaw_bone].clone()
-        p.eye_pose = rotations[:, body.eye_bones].reshape(b, -1).clone()
-    else:
-        mean = body.hands_mean.to(p.body_pose)
-        p.global_orient = rotations[:, 0].clone()
-        p.body_pose = rotations[:, 1:22].reshape(b, -1).clone()
-        p.jaw_pose = rotations[:, 22].clone()
-        p.eye_pose = rotations[:, 23:25].reshape(b, -1).clone()
-        p.left_hand_pose = rotations[:, 25:40].reshape(b, -1) - mean[:45]
-        p.right_hand_pose = rotations[:, 40:55].reshape(b, -1) - mean[45:]
-    p.transl = transl.to(p.body_pose).clone()
-    if expression is not None:
-        p.expression = expression.to(p.body_pose).clone()
-    return p
-
-
-def rest_joints(body: BodyModel) -> Tensor:
-    """(J, 3) joints of the model's rest skeleton: every absolute rotation zero, no
-    translation, the subject's shape."""
-    zeros = torch.zeros(1, body.num_bones, 3)
-    params = params_from_rotations(body, zeros, torch.zeros(1, 3))
-    with torch.no_grad():
-        return body(params, validate=False).joints[0].double()
 
 
 def to_axis_angle(rotations: Tensor) -> Tensor:

@@ -5,7 +5,9 @@ presets of X-Avatar and SNARF built from it live in :mod:`xavatar.methods`.
 """
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from xavatar.model.config import ModelConfig
 
@@ -78,6 +80,16 @@ class TrainConfig:
     """Steps between held-out occupancy accuracy measurements (val.csv)."""
     val_points: int = 4000
     """Near-surface points per held-out frame in that measurement."""
+    optimize_poses: Annotated[bool, tyro.conf.arg(aliases=("--optimize-poses",))] = False
+    """Jointly optimise per-frame offsets of the train frames' body, hand and jaw poses and
+    expressions from the registration (seed §5.6, for noisy registrations); the hand samples
+    then come from the scan instead of the registration, and the refined parameters are
+    written to RUN/refined_params/<split>/<Take>/ in the subject's parameter format."""
+    pose_lr: float = 1e-3
+    """Adam learning rate of the pose offsets (with optimize_poses)."""
+    lambda_pose_prior: float = 1.0
+    """Weight of the prior that keeps the offsets near the registration: per frame the sum of
+    squared offsets (radians for rotations, weights for expressions), averaged over frames."""
 
 
 @dataclass

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from xavatar.body import PartLabel
-from xavatar.body.base import BodyModel
+from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_take_params
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import DataError
@@ -40,6 +40,7 @@ class Frame:
     scan_colors: np.ndarray  # (Vs, 3) float in [0, 1]
     registration: trimesh.Trimesh
     reg_labels: np.ndarray  # (V,) body part labels
+    params: BodyParams | None = None  # the registration (1 frame, translation-free)
 
 
 def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -> list[Frame]:
@@ -65,7 +66,8 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
             mesh = trimesh.Trimesh(v, scan.faces, process=False)
             frames.append(Frame(take.name, f, cond[i], out.bone_transforms[i], mesh,
                                 labels[nearest], colors.astype(np.float32),
-                                trimesh.Trimesh(reg_v, faces, process=False), labels))  # fmt: skip
+                                trimesh.Trimesh(reg_v, faces, process=False), labels,
+                                params[i]))  # fmt: skip
     if not frames:
         raise DataError(f"{subject.root}: no {split} frames")
     return frames
@@ -103,9 +105,12 @@ def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
 def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, part_aware: bool,
                  n_normal: int, n_color: int, uniform_fraction: float | None = None,
-                 uniform_pad: float = 0.1):  # fmt: skip
+                 uniform_pad: float = 0.1, hands_from_scan: bool = False):  # fmt: skip
     """Points, occupancy and labels for one frame (numpy).  Uniform points fill the scan's
-    bounding box padded by ``uniform_pad`` (m)."""
+    bounding box padded by ``uniform_pad`` (m).  Hand samples (part-aware only) lie around the
+    registration's hand vertices with the registration's occupancy, as in X-Avatar, or with
+    ``hands_from_scan`` around the scan's hand vertices with the scan's occupancy (when the
+    registration is not trusted: pose optimisation)."""
     sv, sl = np.asarray(frame.scan.vertices), frame.scan_labels
     c = _counts(n, uniform_fraction)
     lo, hi = frame_bbox(frame, uniform_pad)
@@ -129,10 +134,14 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
             labs.append(np.full(len(pts), int(lab)))
         rv = np.asarray(frame.registration.vertices)
         for lab, key in ((PartLabel.LEFT_HAND, "left_hand"), (PartLabel.RIGHT_HAND, "right_hand")):
-            idx = np.flatnonzero(frame.reg_labels == lab)
-            pts = rv[rng.choice(idx, c[key])] + rng.normal(0, sigma, (c[key], 3))
+            if hands_from_scan:
+                pts = pick(sl == lab, c[key])
+                occ.append(_contains(frame.scan, pts))
+            else:
+                idx = np.flatnonzero(frame.reg_labels == lab)
+                pts = rv[rng.choice(idx, c[key])] + rng.normal(0, sigma, (c[key], 3))
+                occ.append(_contains(frame.registration, pts))  # hands: from the registration
             chunks.append(pts)
-            occ.append(_contains(frame.registration, pts))  # hands: from the registration
             labs.append(np.full(len(pts), int(lab)))
     else:  # SNARF-style: uniform + whole-scan surface samples, no labels
         k = n - len(uniform)
@@ -152,10 +161,10 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
 
 
 def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: bool, n_normal: int,
-                 n_color: int, uniform_fraction: float | None = None,
-                 uniform_pad: float = 0.1) -> PointBatch:  # fmt: skip
+                 n_color: int, uniform_fraction: float | None = None, uniform_pad: float = 0.1,
+                 hands_from_scan: bool = False) -> PointBatch:  # fmt: skip
     parts = [sample_frame(f, n, sigma, rng, part_aware, n_normal, n_color, uniform_fraction,
-                          uniform_pad) for f in frames]  # fmt: skip
+                          uniform_pad, hands_from_scan) for f in frames]  # fmt: skip
     labels = parts[0][2]
     t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
     return PointBatch(t(0), t(1), None if labels is None else torch.from_numpy(labels), t(3), t(4),

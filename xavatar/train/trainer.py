@@ -6,6 +6,8 @@ module adds::
     RUN/log.csv            step, losses, seconds/iteration, points/second
     RUN/val.csv            step, held-out occupancy accuracy
     RUN/tensorboard/       the same scalars, when the ``tensorboard`` package is installed
+    RUN/refined_params/    with ``train.optimize_poses``: the refined train-frame parameters
+                           (:mod:`xavatar.train.poses`), rewritten with every checkpoint
 
 Multi-GPU: launch with ``torchrun --nproc-per-node K -m xavatar.cli train ...``; each process
 samples its own frames and PyTorch DDP averages the gradients.  Only rank 0 touches the run
@@ -25,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from xavatar.body.base import BodyModel
+from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
@@ -45,12 +47,13 @@ from xavatar.train import losses as L
 from xavatar.train.config import NeuralConfig, TrainConfig
 from xavatar.train.data import Frame, PointBatch, load_frames, sample_batch
 from xavatar.train.init import initialise
+from xavatar.train.poses import REFINED_DIR, PoseOffsets, write_refined_params
 from xavatar.train.rig import make_rig
 from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
-LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv")
+LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv", "pose_prior")
 
 
 class TrainStep(nn.Module):
@@ -220,12 +223,13 @@ class Trainer:
         self.is_main = rank == 0
         self.start_step = 0
         self.init_info = {"cached": True, "seconds": 0.0}
+        self.poses: PoseOffsets | None = None
 
     # ---- setup ---------------------------------------------------------------------------
     def setup(self, body: BodyModel, subject: Subject) -> None:
         seed = self.record.seed
         torch.manual_seed(seed)  # network initialisation is part of the seeded run
-        self.body = body
+        self.body, self.subject = body, subject
         self.avatar = XAvatar(self.config.model, body)
         torch.manual_seed(seed + self.rank)
         self.rng = np.random.default_rng(seed + self.rank)
@@ -236,6 +240,10 @@ class Trainer:
             load_frames(subject, "test", body, every=4) if "test" in subject.takes else []
         )
         rig = make_rig(body, self.cfg.rig)
+        if self.cfg.optimize_poses:
+            # offsets live with the body model (on the CPU): the bone transforms are computed
+            # there each step and moved to the device
+            self.poses = PoseOffsets(BodyParams.cat([f.params for f in self.frames]))
         opt_state = None
         if self.resumed:
             opt_state = self.resume()
@@ -259,7 +267,11 @@ class Trainer:
             self.step_module = nn.parallel.DistributedDataParallel(
                 self.step_module, find_unused_parameters=True
             )
-        self.opt = torch.optim.Adam(self.avatar.parameters(), lr=self.cfg.lr)
+        groups = [{"params": list(self.avatar.parameters()), "lr": self.cfg.lr}]
+        if self.poses is not None:  # a second group: the pose offsets, at their own rate
+            groups.append({"params": list(self.poses.parameters()), "lr": self.cfg.pose_lr})
+        self.base_lrs = [g["lr"] for g in groups]
+        self.opt = torch.optim.Adam(groups)
         if opt_state is not None:
             self.opt.load_state_dict(opt_state)
 
@@ -268,6 +280,8 @@ class Trainer:
         ckpt = load_checkpoint(self.out)
         try:
             self.avatar.load_state_dict(ckpt["model"])
+            if self.poses is not None:
+                self.poses.load_state_dict(ckpt["poses"])
             self.start_step = int(ckpt["step"])
             torch.set_rng_state(ckpt["torch_rng"])
             _set_rng_state(self.rng, ckpt["numpy_rng"])
@@ -296,14 +310,22 @@ class Trainer:
             c.color_points,
             c.uniform_fraction,
             c.uniform_pad,
+            hands_from_scan=self.poses is not None,
         )
         batch = _to(batch, self.device)
-        cond = torch.stack([f.cond for f in fs]).to(self.device)
-        tfs = torch.stack([f.tfs for f in fs]).to(self.device)
+        if self.poses is not None:  # the frames' refined poses, differentiable
+            cond, tfs = self.poses.inputs(self.body, torch.as_tensor(pick))
+            cond, tfs = cond.to(self.device), tfs.to(self.device)
+        else:
+            cond = torch.stack([f.cond for f in fs]).to(self.device)
+            tfs = torch.stack([f.tfs for f in fs]).to(self.device)
         if c.warmup_steps:
-            for group in self.opt.param_groups:
-                group["lr"] = c.lr * min(1.0, (step + 1) / c.warmup_steps)
+            for group, lr in zip(self.opt.param_groups, self.base_lrs, strict=True):
+                group["lr"] = lr * min(1.0, (step + 1) / c.warmup_steps)
         terms = self.step_module(batch, cond, tfs, step)
+        if self.poses is not None:
+            terms["pose_prior"] = self.poses.prior()
+            terms["total"] = terms["total"] + c.lambda_pose_prior * terms["pose_prior"]
         self.opt.zero_grad(set_to_none=True)
         terms["total"].backward()
         if c.grad_clip:
@@ -328,6 +350,10 @@ class Trainer:
             "numpy_rng": _rng_state(self.rng),
             "val_rng": _rng_state(self.val_rng),
         }
+        if self.poses is not None:
+            state["poses"] = self.poses.state_dict()
+            frames = [(f.take, f.frame) for f in self.frames]
+            write_refined_params(self.out, self.subject, "train", frames, self.poses.params())
         save_checkpoint(self.out, state)
 
     # ---- the loop ------------------------------------------------------------------------
@@ -380,7 +406,16 @@ class Trainer:
             "last_loss": history[-1][0] if history else None,
             "val_accuracy": val_acc,
             "init": self.init_info,
+            "pose_offsets": self._offset_summary(),
         }
+
+    def _offset_summary(self) -> dict | None:
+        """Mean / max joint-rotation offset (deg) of the refined poses (None without them)."""
+        if self.poses is None:
+            return None
+        angles = self.poses.offset_angles().rad2deg()
+        return {"mean_deg": float(angles.mean()), "max_deg": float(angles.max()),
+                "refined_params": str(self.out / REFINED_DIR)}  # fmt: skip
 
 
 def _to(batch: PointBatch, dev: torch.device) -> PointBatch:
@@ -452,6 +487,11 @@ def fit_neural(
         if max_steps is not None:
             config.train.steps = max_steps
         record = _new_record(method, config, subject, body_model, body_dir, mode, seed or 0)
+    if distributed and config.train.optimize_poses:
+        raise XAvatarError(
+            "--train.optimize-poses runs in one process only (not under torchrun): the pose "
+            "offsets are not synchronised between ranks"
+        )
     steps = max_steps if max_steps is not None else config.train.steps
     trainer = Trainer(out, record, config, device, resume, rank, distributed)
     with _determinism(config.train.deterministic):

@@ -34,3 +34,11 @@ class SynthConfig:
     skirt: bool = False
     """Add a loose skirt (a solid joined to the scan by a boolean union) that bridges the legs,
     so scans are no longer body vertices plus offsets; then no scan_to_body.npy is written."""
+    pose_noise_deg: float = 0.0
+    """Noisy registrations (seed Tab. 10): Gaussian rotation noise of this std (degrees per
+    axis) on every body, finger and jaw joint of the written ANNY/ parameters and meshes (not
+    the root orientation, eyes or translation); the scans are those of the true poses, byte for
+    byte as without noise, and the true parameters go to true_params/ in each take."""
+    expression_noise: float = 0.0
+    """Std of Gaussian noise on each of the registration's 52 facial-action weights (scans
+    unchanged; the true values in true_params/ as with --pose-noise-deg)."""

@@ -8,6 +8,9 @@ the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and
 ``minimal=True`` gives a minimally-clothed subject (the body surface itself, like GRAB);
 ``skirt=True`` adds a loose skirt joined by a boolean union (``skirt.py``), so the scans are no
 longer body vertices plus offsets (and no ``scan_to_body.npy`` is written).
+``pose_noise_deg`` / ``expression_noise`` write noisy registrations (``noise.py``): ``ANNY/``
+holds the perturbed parameters and meshes, ``true_params/`` (same file names and format) the
+true ones the scans were posed with; the scans are byte-identical to the noise-free subject's.
 """
 
 import json
@@ -27,6 +30,7 @@ from xavatar.data.params import params_to_dicts
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.garments import clothing_displacement, garment_masks
 from xavatar.data.synth.motions import TEST_PROGRAM, TRAIN_PROGRAM, Rig, poses_to_params, take_poses
+from xavatar.data.synth.noise import perturb_registration
 from xavatar.data.synth.skirt import (
     SkirtRig,
     is_closed,
@@ -53,7 +57,9 @@ log = logging.getLogger(__name__)
 #: Files synth writes at the top of a subject folder (replaced with --force).
 OWN_FILES = ("gender.txt", "body_model.json", "scan_to_body.npy", "synth.json")
 #: What a take folder written by synth holds (``meshes_ply``/``pcl``: in-dataset caches).
-TAKE_ENTRIES = frozenset({"meshes_pkl", "ANNY", "render", "meshes_ply", "pcl"})
+TAKE_ENTRIES = frozenset({"meshes_pkl", "ANNY", "true_params", "render", "meshes_ply", "pcl"})
+#: Where a take of a subject with noisy registrations keeps the true parameters (and meshes).
+TRUE_PARAMS_DIR = "true_params"
 _TAKE_RE = re.compile(r"^Take\d+$")
 
 
@@ -70,6 +76,8 @@ def _check(cfg: SynthConfig) -> None:
         raise XAvatarError("--image-scale must be in 0.05..2")
     if cfg.noise_mm < 0 or cfg.holes < 0:
         raise XAvatarError("--noise-mm and --holes must be ≥ 0")
+    if not 0 <= cfg.pose_noise_deg <= 45 or not 0 <= cfg.expression_noise <= 1:
+        raise XAvatarError("--pose-noise-deg must be in 0..45 and --expression-noise in 0..1")
     if len(cfg.phenotype) != 6 or not all(0 <= x <= 1 for x in cfg.phenotype):
         raise XAvatarError("--phenotype needs 6 values in [0, 1]")
 
@@ -234,6 +242,9 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
     rig = Rig(body)
     builder = ScanBuilder(body, cfg)
     rng = np.random.default_rng(cfg.seed)
+    # registration noise draws from its own generator: the scans stay byte-identical
+    noisy = cfg.pose_noise_deg > 0 or cfg.expression_noise > 0
+    noise_rng = np.random.default_rng([cfg.seed, 10])
     _remove_previous_subject(out, previous)
     gender = "female" if cfg.phenotype[0] >= 0.5 else "male"
     (out / "gender.txt").write_text(gender + "\n")
@@ -256,7 +267,7 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
         n_frames = cfg.frames if split == "train" else cfg.test_frames
         for k, spec in enumerate(program):
             take_dir = out / split / f"Take{k + 1}"
-            for sub in ("meshes_pkl", "ANNY"):
+            for sub in ("meshes_pkl", "ANNY") + ((TRUE_PARAMS_DIR,) if noisy else ()):
                 (take_dir / sub).mkdir(parents=True, exist_ok=True)
             poses = take_poses(
                 rig, spec, n_frames, seed=cfg.seed * 100 + k + (50 if split == "test" else 0)
@@ -265,6 +276,14 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
             with torch.no_grad():
                 output = body(params)
             posed, posed_joints = output.vertices.numpy(), output.joints.numpy()
+            reg_params, reg_posed = params, posed
+            if noisy:
+                reg_params = perturb_registration(
+                    params, body, cfg.pose_noise_deg, cfg.expression_noise, noise_rng
+                )
+                with torch.no_grad():
+                    reg_posed = body(reg_params).vertices.numpy()
+            reg_fields = params_to_dicts(reg_params)
             frames = list(range(1, n_frames + 1))
             cams = None
             if cfg.rgbd:
@@ -273,9 +292,13 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
                 scan = builder.scan(posed[i], poses[i].rotations, rng, posed_joints[i])
                 write_scan_pkl(take_dir / "meshes_pkl" / f"mesh-f{frame:05d}.pkl", scan)
                 write_atlas_pkl(take_dir / "meshes_pkl" / f"atlas-f{frame:05d}.pkl", builder.atlas)
-                write_params_pkl(take_dir / "ANNY" / f"mesh-f{frame:05d}_anny.pkl", fields)
-                reg = trimesh.Trimesh(posed[i], body.faces.numpy(), process=False)
-                reg.export(take_dir / "ANNY" / f"mesh-f{frame:05d}_anny.ply")
+                registrations = [("ANNY", reg_fields[i], reg_posed[i])]
+                if noisy:
+                    registrations.append((TRUE_PARAMS_DIR, fields, posed[i]))
+                for sub, values, vertices in registrations:
+                    write_params_pkl(take_dir / sub / f"mesh-f{frame:05d}_anny.pkl", values)
+                    reg = trimesh.Trimesh(vertices, body.faces.numpy(), process=False)
+                    reg.export(take_dir / sub / f"mesh-f{frame:05d}_anny.ply")
                 if cams is not None:
                     _render_frame(take_dir, frame, i, scan, builder.atlas, cams)
                 bar.update(1)

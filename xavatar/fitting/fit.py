@@ -1,0 +1,441 @@
+"""Staged fitting of a body model to 3D landmarks and, optionally, to a scan surface.
+
+The library behind ``xavatar register`` (and meant for any "body to 3D points" fit): the
+stages of seed Tab. 5 / smplify-x in spirit — global orientation + translation, + body pose,
++ shape, + scan surface, hands, face + expression — each a :class:`Stage` naming what is free,
+which landmark groups count and the weights of the priors.  Every stage runs Adam on
+
+    E = Σ_g λ_g Σ_l∈g c_l ρ(‖x_l − y_l‖) / Σ c        landmark terms, GMoF ρ with σ (cm units)
+      + λ_s2m ρ((s − v)·n_v) + λ_m2s ρ((v − q)·n_q)    scan → body and body → scan, point-to-plane
+      + λ_pose ‖θ_body‖² + λ_hand ‖θ_hands‖² + λ_expr ‖ψ‖² + λ_jaw ‖θ_jaw‖² + λ_shape ‖Δβ‖²
+      + λ_pen E_penetration                           vertices inside other parts' capsules
+
+with the fast :class:`~xavatar.fitting.poser.Poser` (rotations relative to the rest skeleton,
+so ‖θ‖² pulls towards straight limbs and flat hands).  Priors need no gated files.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from xavatar.body.base import BodyModel
+from xavatar.body.lbs import matrix_to_axis_angle
+from xavatar.body.pose import bone_fields
+from xavatar.fitting.landmarks import LandmarkRegressor
+from xavatar.fitting.poser import Poser
+
+#: What a stage can free: rotation groups (by BodyParams field), translation, expression, shape.
+FREE = ("global", "transl", "body", "left_hand", "right_hand", "jaw", "eyes", "expression",
+        "shape")  # fmt: skip
+_FIELD_OF = {"global": "global_orient", "body": "body_pose", "left_hand": "left_hand_pose",
+             "right_hand": "right_hand_pose", "jaw": "jaw_pose", "eyes": "eye_pose"}  # fmt: skip
+
+
+@dataclass
+class Stage:
+    """One fitting stage.  Weights multiply squared centimetres (landmarks, surfaces) or
+    squared radians (priors)."""
+
+    name: str
+    free: tuple[str, ...]
+    iterations: int
+    lr: float = 0.02
+    landmarks: dict[str, float] = field(default_factory=dict)
+    """landmark group → weight (groups: the ``groups`` given to :func:`fit_stages`)."""
+    scan_to_body: float = 0.0
+    body_to_scan: float = 0.0
+    pose_prior: float = 1e-3
+    hand_prior: float = 1e-3
+    expression_prior: float = 1e-3
+    jaw_prior: float = 1e-2
+    shape_prior: float = 1e-2
+    penetration: float = 0.0
+    optimizer: str = "lbfgs"
+    """"lbfgs" (``iterations`` outer steps of up to 10 strong-Wolfe iterations; scan matches
+    are refreshed once per outer step, so each step minimises a smooth energy) or "adam"."""
+    sigma_cm: float | None = None
+    """GMoF scale of this stage's distance terms (None: the fitter's); large early (≈ L2, so
+    far landmarks still pull), small late (robust to wrong detections and clothing)."""
+
+
+@dataclass
+class FitState:
+    """rotations (B, J, 3) absolute axis-angle; transl (B, 3); expression (B, n_expr);
+    shape_offset (n_shape,) relative to the poser's build shape."""
+
+    rotations: Tensor
+    transl: Tensor
+    expression: Tensor
+    shape_offset: Tensor
+
+    def detach(self) -> "FitState":
+        return FitState(*(t.detach().clone() for t in (self.rotations, self.transl,
+                                                          self.expression, self.shape_offset)))  # fmt: skip
+
+    def frames(self, index) -> "FitState":
+        return FitState(self.rotations[index].clone(), self.transl[index].clone(),
+                        self.expression[index].clone(), self.shape_offset.clone())  # fmt: skip
+
+
+@dataclass
+class ScanTarget:
+    """A scan (or any oriented point set) to fit to: points (N, 3), normals (N, 3) unit; and
+    ``samples`` (M,) indices of the points used for the scan → body term."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    samples: np.ndarray
+    tree: cKDTree = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.tree = cKDTree(self.points)
+
+    @staticmethod
+    def from_mesh(vertices: np.ndarray, faces: np.ndarray, samples: int = 6000,
+                  seed: int = 0) -> "ScanTarget":  # fmt: skip
+        import trimesh
+
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        normals = np.asarray(mesh.vertex_normals, np.float64)
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(vertices), size=min(samples, len(vertices)), replace=False)
+        return ScanTarget(np.asarray(vertices, np.float64), normals, np.sort(pick))
+
+
+def gmof(squared: Tensor, sigma: float) -> Tensor:
+    """Geman-McClure ρ of squared residuals: σ² r² / (σ² + r²) (≈ r² near 0, → σ² far)."""
+    s2 = sigma * sigma
+    return s2 * squared / (s2 + squared)
+
+
+def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
+    """(B, V, 3) unit area-weighted vertex normals of (B, V, 3) vertices and (F, 3) faces."""
+    tri = vertices[:, faces]  # (B, F, 3, 3)
+    n = torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
+    out = torch.zeros_like(vertices)
+    for k in range(3):
+        out.index_add_(1, faces[:, k], n)
+    return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R (3, 3) and translation t (3,) minimising Σ‖R s_i + t − t_i‖² (no scale)."""
+    a, b = source.mean(0), target.mean(0)
+    h = (source - a).T @ (target - b)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, b - r @ a
+
+
+class Fitter:
+    """Fits a :class:`Poser` through a :class:`LandmarkRegressor` to per-frame targets.
+
+    Args:
+        body: the body model (topology, bone groups, part labels).
+        poser: built at the shape to start from (``shape_step`` set if a stage frees shape).
+        regressor: the landmark definitions.
+        groups: landmark group → (K,) indices into the regressor's landmarks.
+        sigma_cm: GMoF scale of all distance terms.
+        max_match: scan/body pairs farther apart than this (m) are ignored.
+        shape_bounds: allowed range of build shape + offset (Anny phenotype: [0, 1]).
+    """
+
+    def __init__(
+        self,
+        body: BodyModel,
+        poser: Poser,
+        regressor: LandmarkRegressor,
+        groups: dict[str, np.ndarray],
+        sigma_cm: float = 3.0,
+        max_match: float = 0.05,
+        shape_bounds: tuple[float, float] | None = None,
+    ) -> None:
+        self.body, self.poser, self.regressor = body, poser, regressor
+        self.groups = {k: torch.as_tensor(np.asarray(v), dtype=torch.long)
+                       for k, v in groups.items()}  # fmt: skip
+        self.sigma = sigma_cm
+        self.max_match = max_match
+        self.shape_bounds = shape_bounds
+        fields = bone_fields(body)
+        j = body.num_bones
+        self.masks = {}
+        for name, fld in _FIELD_OF.items():
+            m = torch.zeros(j, 1)
+            m[fields[fld]] = 1.0
+            self.masks[name] = m
+        self.faces = body.faces
+        self._segments = _bone_segments(body)
+        # landmark-only stages pose just the vertices the regressor reads
+        v = poser.num_vertices
+        used = torch.unique(regressor.index[regressor.index < v])
+        remap = torch.full((v + poser.rest_joints.shape[0],), -1, dtype=torch.long)
+        remap[used] = torch.arange(len(used))
+        remap[v:] = len(used) + torch.arange(poser.rest_joints.shape[0])
+        self._lm_vertices = used
+        self._lm_regressor = LandmarkRegressor(regressor.names, remap[regressor.index],
+                                               regressor.weight, regressor.residual)  # fmt: skip
+        self._matches: dict[int, tuple] = {}
+        self._refresh = True
+
+    # ---- the pieces of the energy ---------------------------------------------------------
+    def pose(self, state: FitState, vertices: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        offset = state.shape_offset if hasattr(self.poser, "shape_basis") else None
+        return self.poser(state.rotations, state.transl, state.expression, offset, vertices)
+
+    def landmark_energy(self, lm: Tensor, targets: Tensor, confidence: Tensor,
+                        weights: dict[str, float], sigma: float) -> Tensor:  # fmt: skip
+        d2 = ((lm - targets.nan_to_num()) * 100.0).square().sum(-1)  # (B, L) cm²
+        total = lm.new_zeros(())
+        for g, w in weights.items():
+            if w == 0 or g not in self.groups:
+                continue
+            idx = self.groups[g]
+            c = confidence[:, idx]
+            total = total + w * (c * gmof(d2[:, idx], sigma)).sum() / c.sum().clamp_min(1.0)
+        return total
+
+    def surface_energy(self, vertices: Tensor, scans: list[ScanTarget], stage: Stage,
+                       sigma: float) -> Tensor:
+        normals = vertex_normals(vertices.detach(), self.faces)
+        total = vertices.new_zeros(())
+        for b, scan in enumerate(scans):
+            v, n = vertices[b], normals[b]
+            if self._refresh or b not in self._matches:
+                self._matches[b] = self._match(v.detach(), n, scan)
+            (m_idx, m_q), (s_idx, s_vi) = self._matches[b]
+            if stage.body_to_scan > 0 and len(m_idx):
+                qp = torch.from_numpy(scan.points[m_q]).to(v)
+                qn = torch.from_numpy(scan.normals[m_q]).to(v)
+                r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0
+                total = total + stage.body_to_scan * gmof(r * r, sigma).mean()
+            if stage.scan_to_body > 0 and len(s_idx):
+                sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
+                r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0
+                total = total + stage.scan_to_body * gmof(r * r, sigma).mean()
+        return total / max(len(scans), 1)
+
+    def _match(self, v: Tensor, n: Tensor, scan: ScanTarget):
+        """Closest-point pairs with compatible normals, both ways: body vertex → scan point
+        and scan sample → body vertex (index arrays)."""
+        vd, nd = v.numpy().astype(np.float64), n.numpy()
+        dist, q = scan.tree.query(vd, distance_upper_bound=self.max_match)
+        ok = np.isfinite(dist)
+        ok[ok] &= np.einsum("ij,ij->i", nd[ok], scan.normals[q[ok]]) > 0.5
+        m2s = (torch.from_numpy(np.flatnonzero(ok)), q[ok])
+        s = scan.points[scan.samples]
+        dist, vi = cKDTree(vd).query(s, distance_upper_bound=self.max_match)
+        ok = np.isfinite(dist)
+        ok[ok] &= np.einsum("ij,ij->i", nd[vi[ok]], scan.normals[scan.samples][ok]) > 0.5
+        s2m = (np.flatnonzero(ok), torch.from_numpy(vi[ok]))
+        return m2s, s2m
+
+    def prior_energy(self, state: FitState, stage: Stage) -> Tensor:
+        rot = state.rotations
+        sq = rot.square().sum(-1)  # (B, J)
+        b = rot.shape[0]
+        e = stage.pose_prior * (sq * self.masks["body"][:, 0]).sum() / b
+        hands = self.masks["left_hand"][:, 0] + self.masks["right_hand"][:, 0]
+        e = e + stage.hand_prior * (sq * hands).sum() / b
+        e = e + stage.jaw_prior * (sq * self.masks["jaw"][:, 0]).sum() / b
+        e = e + stage.expression_prior * state.expression.square().sum() / b
+        e = e + stage.shape_prior * state.shape_offset.square().sum()
+        return e
+
+    def penetration_energy(self, vertices: Tensor) -> Tensor:
+        """Vertices inside the capsule of a bone they are not skinned to (cm², mean)."""
+        seg = self._segments
+        if seg is None:
+            return vertices.new_zeros(())
+        joints_a, joints_b, radius, allowed, idx = seg
+        v = vertices[:, idx]  # (B, N, 3) candidate vertices (arms, hands, legs)
+        _, posed_joints = self._last_joints
+        a, bb = posed_joints[:, joints_a], posed_joints[:, joints_b]  # (B, S, 3)
+        ab = bb - a
+        t = ((v.unsqueeze(2) - a.unsqueeze(1)) * ab.unsqueeze(1)).sum(-1)
+        t = (t / ab.square().sum(-1).unsqueeze(1).clamp_min(1e-8)).clamp(0, 1)
+        closest = a.unsqueeze(1) + t.unsqueeze(-1) * ab.unsqueeze(1)
+        depth = (radius - (v.unsqueeze(2) - closest).norm(dim=-1)).clamp_min(0) * 100.0
+        depth = depth * (~allowed).float()  # (N, S): a vertex may sit in its own bones' capsules
+        return depth.square().sum(-1).mean()
+
+    # ---- the stages ----------------------------------------------------------------------------
+    def run(
+        self,
+        state: FitState,
+        stages: list[Stage],
+        targets: Tensor,
+        confidence: Tensor,
+        scans: list[ScanTarget] | None = None,
+    ) -> tuple[FitState, list[dict]]:
+        """Run ``stages`` from ``state`` on targets (B, L, 3) with confidence (B, L) (0 =
+        missing) and optional per-frame scans → the fitted state and a log per stage (energy
+        at start and end, seconds)."""
+        state = state.detach()
+        confidence = torch.where(torch.isfinite(targets).all(-1), confidence, 0.0)
+        log = []
+        for stage in stages:
+            unknown = set(stage.free) - set(FREE)
+            if unknown:
+                raise ValueError(f"stage {stage.name}: unknown free parameters {sorted(unknown)}")
+            mask = sum((self.masks[k] for k in stage.free if k in self.masks),
+                       torch.zeros_like(self.masks["body"]))  # fmt: skip
+            tensors = {"rot": state.rotations, "transl": state.transl,
+                       "expr": state.expression, "shape": state.shape_offset}  # fmt: skip
+            train = [tensors["rot"]] if mask.any() else []
+            if "transl" in stage.free:
+                train.append(tensors["transl"])
+            if "expression" in stage.free:
+                train.append(tensors["expr"])
+            if "shape" in stage.free:
+                train.append(tensors["shape"])
+            for t in train:
+                t.requires_grad_(True)
+            start, first = time.perf_counter(), None
+            self._refresh = True
+
+            def closure():
+                nonlocal first
+                opt.zero_grad()
+                energy = self.energy(state, stage, targets, confidence, scans)
+                self._refresh = False
+                first = float(energy.detach()) if first is None else first
+                energy.backward()
+                if tensors["rot"].grad is not None:
+                    tensors["rot"].grad *= mask
+                return energy
+
+            if stage.optimizer == "lbfgs":
+                opt = torch.optim.LBFGS(train, lr=1.0, max_iter=10, history_size=20,
+                                        line_search_fn="strong_wolfe")  # fmt: skip
+            elif stage.optimizer == "adam":
+                opt = torch.optim.Adam(train, lr=stage.lr)
+            else:
+                raise ValueError(f"stage {stage.name}: unknown optimizer {stage.optimizer!r}")
+            for _ in range(stage.iterations):
+                self._refresh = True
+                opt.step(closure)
+                self._clamp_shape(state, stage)
+            self._refresh = True
+            with torch.no_grad():
+                last = float(self.energy(state, stage, targets, confidence, scans))
+            log.append({"stage": stage.name, "energy_start": first, "energy_end": last,
+                        "iterations": stage.iterations,
+                        "seconds": round(time.perf_counter() - start, 3)})  # fmt: skip
+            state = state.detach()
+        return state, log
+
+    def _clamp_shape(self, state: FitState, stage: Stage) -> None:
+        if self.shape_bounds is None or "shape" not in stage.free:
+            return
+        with torch.no_grad():
+            center = self.poser.shape_center
+            low, high = self.shape_bounds
+            state.shape_offset.copy_((center + state.shape_offset).clamp(low, high) - center)
+
+    def energy(self, state, stage, targets, confidence, scans) -> Tensor:
+        surface = bool(scans) and (stage.scan_to_body > 0 or stage.body_to_scan > 0)
+        if not surface and stage.penetration == 0:  # landmarks only: pose the few vertices used
+            vertices, joints = self.pose(state, self._lm_vertices)
+            lm = self._lm_regressor(vertices, joints)
+        else:
+            vertices, joints = self.pose(state)
+            lm = self.regressor(vertices, joints)
+        self._last_joints = (vertices, joints)
+        sigma = self.sigma if stage.sigma_cm is None else stage.sigma_cm
+        e = self.landmark_energy(lm, targets, confidence, stage.landmarks, sigma)
+        if surface:
+            e = e + self.surface_energy(vertices, scans, stage, sigma)
+        if stage.penetration > 0:
+            e = e + stage.penetration * self.penetration_energy(vertices)
+        return e + self.prior_energy(state, stage)
+
+    # ---- initialisation ----------------------------------------------------------------------
+    def initial_state(self, batch: int) -> FitState:
+        p = self.poser
+        j = p.rest_joints.shape[0]
+        n_shape = p.shape_basis.shape[0] if hasattr(p, "shape_basis") else 0
+        return FitState(torch.zeros(batch, j, 3), torch.zeros(batch, 3),
+                        torch.zeros(batch, p.expression_basis.shape[0]),
+                        torch.zeros(n_shape))  # fmt: skip
+
+    def align(self, state: FitState, targets: Tensor, confidence: Tensor,
+              torso: np.ndarray) -> FitState:  # fmt: skip
+        """Set each frame's global rotation and translation by Kabsch on the ``torso``
+        landmarks (shoulders, hips) of the current pose; frames with < 3 of them are kept."""
+        state = state.detach()
+        with torch.no_grad():
+            zero = state.detach()
+            zero.rotations[:, 0] = 0
+            zero.transl[:] = 0
+            vertices, joints = self.pose(zero)
+            lm = self.regressor(vertices, joints).numpy()
+        root = self.poser.rest_joints[0].numpy()
+        for b in range(targets.shape[0]):
+            ok = torso[(confidence[b, torso] > 0).numpy() & torch.isfinite(targets[b, torso]).all(-1).numpy()]
+            if len(ok) < 3:
+                continue
+            r, t = kabsch(lm[b, ok].astype(np.float64), targets[b, ok].numpy().astype(np.float64))
+            # x = R (a − r0) + r0 + transl  ⇒  transl = t + R r0 − r0
+            state.rotations[b, 0] = matrix_to_axis_angle(torch.from_numpy(r).float())
+            state.transl[b] = torch.from_numpy(t + r @ root - root).float()
+        return state
+
+
+def _bone_segments(body: BodyModel):
+    """Capsules along the arm and leg bones for the penetration term, or None.
+
+    Each capsule joins a bone head to its child's head; its radius is the median distance of
+    the canonical vertices mostly skinned to it.  A vertex is tested against every capsule
+    except those of bones it carries weight on (and their neighbours)."""
+    j_names = body.bone_names
+    weights = body.skinning_weights
+    dominant = weights.argmax(1)
+    children = {}
+    for j, p in enumerate(body.parents):
+        if p >= 0 and p not in children:
+            children[p] = j
+    cano_j = body.canonical_joints
+    cano_v = body.canonical_vertices
+    segments = []
+    keys = ("upperarm", "lowerarm", "upperleg", "lowerleg", "elbow", "knee", "_shoulder",
+            "_hip", "forearm", "spine")  # fmt: skip
+    for j, name in enumerate(j_names):
+        low = name.lower()
+        if not any(k in low for k in keys) or j not in children:
+            continue
+        mine = (dominant == j).nonzero().flatten()
+        if len(mine) < 20:
+            continue
+        a, b = cano_j[j], cano_j[children[j]]
+        ab = b - a
+        t = (((cano_v[mine] - a) @ ab) / ab.square().sum().clamp_min(1e-8)).clamp(0, 1)
+        dist = (cano_v[mine] - (a + t[:, None] * ab)).norm(dim=-1)
+        segments.append((j, children[j], float(dist.median()) * 0.8))
+    if not segments:
+        return None
+    ja = torch.tensor([s[0] for s in segments])
+    jb = torch.tensor([s[1] for s in segments])
+    radius = torch.tensor([s[2] for s in segments])
+    # candidate vertices: those of limbs and hands (where self-penetration happens in fits)
+    limb_bones = set(ja.tolist()) | {j for j, n in enumerate(j_names)
+                                     if "hand" in n.lower() or "wrist" in n.lower()
+                                     or "finger" in n.lower()}  # fmt: skip
+    idx = torch.tensor([i for i, d in enumerate(dominant.tolist()) if d in limb_bones])
+    if len(idx) > 3000:
+        idx = idx[torch.linspace(0, len(idx) - 1, 3000).long()]
+    neighbours = torch.zeros(body.num_bones, len(segments), dtype=torch.bool)
+    for s, (a, b, _) in enumerate(segments):
+        for bone in (a, b, body.parents[a]):
+            if bone >= 0:
+                neighbours[bone, s] = True
+        for c, p in enumerate(body.parents):
+            if p in (a, b):
+                neighbours[c, s] = True
+    carried = weights[idx] > 0.05  # (N, J)
+    allowed = (carried.float() @ neighbours.float()) > 0  # (N, S)
+    return ja, jb, radius, allowed, idx

@@ -1,0 +1,82 @@
+"""Where the detector's landmarks sit on the body model, learned from the detector itself.
+
+A detector's "elbow" or "mouth corner" is not a joint or a vertex of any body model; hand-made
+tables of vertex ids carry a 5–15 mm definition mismatch (shared/reference/registration.md).
+Instead the canonical body is rendered from the registration's own camera rig, the detector
+runs on those renders, the landmarks are triangulated, and each one is written as a convex
+combination of nearby body vertices and joints (:func:`xavatar.fitting.landmarks.fit_regressor`).
+The result is cached per body model, shape and detector.
+"""
+
+import hashlib
+import io as _io
+
+import numpy as np
+import torch
+
+from xavatar.body.base import BodyModel
+from xavatar.errors import RegistrationError
+from xavatar.fitting.landmarks import LandmarkRegressor, fit_regressor
+from xavatar.io import cache_dir
+from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector
+from xavatar.register.locate import locate_landmarks
+from xavatar.register.views import render_views, view_cameras
+
+#: Bump when the calibration procedure changes (invalidates cached regressors).
+CALIBRATION_VERSION = 1
+#: Views of the canonical body used for calibration (more than a registration uses).
+CALIBRATION_VIEWS = 12
+
+
+def _key(body: BodyModel, detector: Detector, views: int, image_height: int) -> str:
+    h = hashlib.sha256()
+    h.update(f"{CALIBRATION_VERSION}|{body.name}|{detector.name}|{views}|{image_height}|".encode())
+    h.update("|".join(LANDMARKS).encode())
+    h.update(body.canonical_vertices.detach().cpu().numpy().astype(np.float32).tobytes())
+    return h.hexdigest()[:24]
+
+
+def calibrate_landmarks(
+    body: BodyModel,
+    detector: Detector,
+    views: int = CALIBRATION_VIEWS,
+    image_height: int = 960,
+    use_cache: bool = True,
+) -> tuple[LandmarkRegressor, dict]:
+    """The detector's landmarks on ``body`` → (regressor over all :data:`LANDMARKS`, report).
+
+    Landmarks the detector does not find on the canonical body get zero weight rows pointing
+    at vertex 0 and are listed in ``report["missing"]``; the fit then ignores them."""
+    path = cache_dir() / "landmarks" / f"{_key(body, detector, views, image_height)}.npz"
+    if use_cache and path.is_file():
+        with np.load(path, allow_pickle=False) as data:
+            reg = LandmarkRegressor.from_dict(dict(data))
+            report = {"cached": str(path), "missing": [str(n) for n in data["missing"]]}
+        return reg, report
+    with torch.no_grad():
+        cano = body.canonical()
+    vertices = cano.vertices[0].cpu().numpy().astype(np.float64)
+    joints = cano.joints[0].cpu().numpy().astype(np.float64)
+    faces = body.faces.cpu().numpy()
+    cameras = view_cameras(vertices, count=views, image_height=image_height,
+                           image_width=round(image_height * 9 / 16))  # fmt: skip
+    located = locate_landmarks(render_views(vertices, faces, cameras), cameras, detector)
+    found = np.isfinite(located.points).all(1)
+    if not found[LANDMARK_GROUPS["body"]].any():
+        raise RegistrationError(
+            f"{detector.name} found no body landmarks on renders of the canonical {body.name} "
+            "body; cannot calibrate the landmark definitions"
+        )
+    points = np.where(found[:, None], located.points, vertices[0])
+    reg = fit_regressor(list(LANDMARKS), points, vertices, joints)
+    reg.weight[~torch.from_numpy(found)] = 0.0
+    missing = [n for n, ok in zip(LANDMARKS, found, strict=True) if not ok]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = _io.BytesIO()
+    np.savez(buf, **reg.to_dict(), missing=np.asarray(missing, dtype=str))
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(path)
+    report = {"missing": missing, "located": located.report,
+              "residual_mm": round(float(reg.residual[found].mean() * 1000), 3)}  # fmt: skip
+    return reg, report

@@ -1,0 +1,401 @@
+"""``xavatar register``: fit the body model to every scan of a subject (SPEC §9, seed §1).
+
+Per frame: render the scan from a ring of virtual cameras → 2D landmarks per view (a pluggable
+:class:`~xavatar.register.detect.Detector`, MediaPipe Holistic by default) → hand-view filter →
+confidence-weighted DLT with outlier views dropped → staged fit (:mod:`xavatar.fitting.fit`):
+global orientation + translation, body pose, scan surface, hands, face + expression.  The
+shape is estimated once (from ``--shape-from``, a minimally clothed take of the same person,
+else from the first frames) and then frozen; each frame starts from the previous one.
+
+The output is a complete subject in the input's layout (scans hard-linked or copied, the shape
+in ``body_model.json`` / ``mean_shape_smplx.npy``, per-frame parameter files and registration
+meshes) on which ``xavatar train`` runs unchanged, plus ``register_report.json``.
+"""
+
+import json
+import os
+import re
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from xavatar.body import create_body_model
+from xavatar.body.base import BodyModel
+from xavatar.data.params import params_to_file_dicts
+from xavatar.data.xhumans import (
+    SPLITS,
+    SUBJECT_FORMAT,
+    SUBJECT_FORMAT_VERSION,
+    Take,
+    read_scan_pkl,
+    write_params_pkl,
+)
+from xavatar.errors import DataError, RegistrationError
+from xavatar.fitting.fit import Fitter, FitState, ScanTarget, Stage
+from xavatar.fitting.landmarks import LandmarkRegressor
+from xavatar.fitting.poser import Poser
+from xavatar.io import require_empty_dir
+from xavatar.progress import Progress
+from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector
+from xavatar.register.locate import Located, locate_landmarks
+from xavatar.register.views import render_views, view_cameras
+
+_MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
+#: Torso landmarks for the rigid initialisation (Kabsch).
+TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
+
+
+@dataclass
+class RegisterConfig:
+    """Settings of ``xavatar register``."""
+
+    views: int = 8
+    """Virtual cameras on a ring around each scan."""
+    image_height: int = 960
+    """Render height in pixels (width 9/16 of it); MediaPipe gains nothing above ~960."""
+    iou_threshold: float = 0.3
+    """Per view, both hands are dropped when their boxes overlap more than this (seed §1)."""
+    max_error_px: float = 12.0
+    """A view whose reprojection error for a landmark exceeds this is dropped for it."""
+    shape_frames: int = 4
+    """Frames used to estimate the shape (from --shape-from, else the first frames)."""
+    shape_rounds: int = 2
+    """Re-linearisations of the shape model during shape estimation."""
+    iterations: float = 1.0
+    """Scale of every stage's iteration count (0.5: faster, less accurate)."""
+    warm_iterations: float = 0.6
+    """Further scale of the stages of frames that start from the previous frame."""
+    surface_samples: int = 6000
+    """Scan points of the scan → body term per frame."""
+
+
+def _stages(scale: float) -> list[Stage]:
+    """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²)."""
+
+    def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
+        return max(1, round(k * scale))
+
+    body, hands, face = {"body": 1.0}, {"left_hand": 1.0, "right_hand": 1.0}, {"face": 1.0}
+    allpts = {**body, **hands, **face}
+    pose_free = ("global", "transl", "body")
+    return [
+        Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
+        Stage("body", (*pose_free, "left_hand", "right_hand"), n(8), 0.03, allpts, sigma_cm=20,
+              pose_prior=1e-2),
+        Stage("surface", (*pose_free, "left_hand", "right_hand"), n(6), 0.01, allpts, scan_to_body=2.0, body_to_scan=1.0,
+              sigma_cm=3, pose_prior=1e-3, penetration=0.1),
+        Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
+              {"body": 1.0, "left_hand": 3.0, "right_hand": 3.0, "face": 1.0}, scan_to_body=2.0,
+              body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
+        Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
+              0.01, {"body": 1.0, "left_hand": 3.0, "right_hand": 3.0, "face": 3.0},
+              scan_to_body=2.0, body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3,
+              expression_prior=1e-2),
+    ]  # fmt: skip
+
+
+def _shape_stages(scale: float) -> list[Stage]:
+    def n(k: int) -> int:
+        return max(1, round(k * scale))
+
+    everything = ("global", "transl", "body", "left_hand", "right_hand", "shape")
+    groups = {"body": 1.0, "left_hand": 1.0, "right_hand": 1.0, "face": 1.0}
+    return [Stage("shape", everything, n(8), 0.01, groups, scan_to_body=2.0, body_to_scan=1.0,
+                  sigma_cm=3, pose_prior=1e-3, shape_prior=1e-3)]  # fmt: skip
+
+
+# ---- input -----------------------------------------------------------------------------------
+
+
+@dataclass
+class InputTake:
+    split: str
+    path: Path
+    frames: list[int]
+
+    def take(self) -> Take:
+        return Take(self.path, self.split, self.frames, "NONE")
+
+
+def find_takes(root: Path) -> list[InputTake]:
+    """The takes of an X-Humans-layout folder of scans (``train|test/TakeN/meshes_pkl``)."""
+    if not root.is_dir():
+        raise DataError(f"--data {root} does not exist or is not a folder")
+    takes = []
+    for split in SPLITS:
+        if not (root / split).is_dir():
+            continue
+        for take_dir in sorted(p for p in (root / split).iterdir() if p.is_dir()):
+            meshes = take_dir / "meshes_pkl"
+            if not meshes.is_dir():
+                raise DataError(f"{take_dir}: missing meshes_pkl/ folder")
+            frames = sorted(int(m.group(1)) for p in meshes.iterdir()
+                            if (m := _MESH_RE.match(p.name)))  # fmt: skip
+            if not frames:
+                raise DataError(f"{meshes}: an empty take (no mesh-fXXXXX.pkl scans)")
+            takes.append(InputTake(split, take_dir, frames))
+    if not takes:
+        raise DataError(f"{root} has no train/ or test/ take folders with meshes_pkl/ scans")
+    return takes
+
+
+def _load_scan(take: InputTake, frame: int):
+    t = take.take()
+    scan = read_scan_pkl(t.mesh_file(frame))  # DataError on corrupt files
+    colors = t.scan_colors(frame, scan)
+    if len(scan.faces) == 0 or len(scan.vertices) < 100:
+        raise DataError(f"{t.mesh_file(frame)}: not a usable mesh ({len(scan.vertices)} vertices, "
+                        f"{len(scan.faces)} faces)")  # fmt: skip
+    return scan, colors
+
+
+# ---- the registration ---------------------------------------------------------------------------
+
+
+class Registrar:
+    """Registers scans to one body model with one detector (see the module docstring)."""
+
+    def __init__(
+        self,
+        body: BodyModel,
+        detector: Detector,
+        regressor: LandmarkRegressor,
+        config: RegisterConfig,
+    ) -> None:
+        self.body, self.detector, self.regressor, self.config = body, detector, regressor, config
+        self.groups = {g: np.asarray(idx) for g, idx in LANDMARK_GROUPS.items()}
+        self.torso = np.array([LANDMARKS.index(n) for n in TORSO])
+        self.bounds = (0.0, 1.0) if body.name == "anny" else (-5.0, 5.0)
+        self.shape = body.subject_shape[0].detach().clone()
+        self._build(self.shape)
+
+    def _build(self, shape: torch.Tensor) -> None:
+        step = 0.05 if self.body.name == "anny" else 1.0
+        self.poser = Poser(self.body, shape=shape, shape_step=step)
+        self.fitter = Fitter(self.body, self.poser, self.regressor, self.groups,
+                             shape_bounds=self.bounds)  # fmt: skip
+
+    def locate(self, vertices, faces, colors) -> Located:
+        c = self.config
+        cams = view_cameras(vertices, count=c.views, image_height=c.image_height,
+                            image_width=round(c.image_height * 9 / 16))  # fmt: skip
+        start = time.perf_counter()
+        renders = render_views(vertices, faces, cams, vertex_colors=colors)
+        located = locate_landmarks(renders, cams, self.detector, c.iou_threshold, c.max_error_px)
+        located.report["seconds_render"] = round(time.perf_counter() - start
+                                                 - located.report["seconds_detect"]
+                                                 - located.report["seconds_triangulate"], 3)  # fmt: skip
+        return located
+
+    def _targets(self, located: list[Located]) -> tuple[torch.Tensor, torch.Tensor]:
+        pts = torch.from_numpy(np.stack([lc.points for lc in located])).float()
+        conf = torch.from_numpy(np.stack([lc.confidence for lc in located])).float()
+        conf = conf * (self.regressor.weight.sum(1) > 0).float()  # uncalibrated landmarks
+        return pts, conf
+
+    def estimate_shape(self, scans: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> dict:
+        """Fit the shape to a few frames jointly (then frozen) → report."""
+        start = time.perf_counter()
+        located = [self.locate(v, f, c) for v, f, c in scans]
+        targets, conf = self._targets(located)
+        self._require_body(located, "shape estimation")
+        surfaces = [ScanTarget.from_mesh(v, f, self.config.surface_samples) for v, f, _ in scans]
+        state = self.fitter.align(self.fitter.initial_state(len(scans)), targets, conf, self.torso)
+        state, log = self.fitter.run(state, _stages(self.config.iterations)[:2], targets, conf)
+        logs = [log]
+        for _ in range(self.config.shape_rounds):
+            state, log = self.fitter.run(state, _shape_stages(self.config.iterations), targets,
+                                         conf, surfaces)  # fmt: skip
+            logs.append(log)
+            shape = (self.poser.shape_center + state.shape_offset).clamp(*self.bounds)
+            self.shape = shape.detach().clone()
+            self._build(self.shape)  # re-linearise around the new shape
+            state = replace(state, shape_offset=torch.zeros_like(state.shape_offset))
+        return {"shape": [round(float(s), 5) for s in self.shape], "frames": len(scans),
+                "stages": logs, "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
+
+    def _require_body(self, located: list[Located], what: str) -> None:
+        body_idx = self.groups["body"]
+        if all(not np.isfinite(lc.points[body_idx]).all(1).any() for lc in located):
+            raise RegistrationError(f"no person found in any view of the {what} scans "
+                                    f"({self.detector.name} detected no body landmarks)")  # fmt: skip
+
+    def fit_frame(self, vertices, faces, colors, previous: FitState | None) -> tuple[FitState, dict]:
+        """Register one scan; ``previous`` (the last frame's fit) is the starting point."""
+        start = time.perf_counter()
+        located = self.locate(vertices, faces, colors)
+        targets, conf = self._targets([located])
+        self._require_body([located], "frame's")
+        scan = ScanTarget.from_mesh(vertices, faces, self.config.surface_samples)
+        t_fit = time.perf_counter()
+        scale = self.config.iterations
+        if previous is None:
+            state = self.fitter.align(self.fitter.initial_state(1), targets, conf, self.torso)
+        else:
+            state = previous.detach()
+            scale *= self.config.warm_iterations
+        state, log = self.fitter.run(state, _stages(scale), targets, conf, [scan])
+        with torch.no_grad():
+            v, j = self.fitter.pose(state)
+            lm = self.regressor(v, j)[0].numpy()
+        err = np.linalg.norm(lm - located.points, axis=1) * 1000
+        report = {
+            **located.report,
+            "landmark_error_mm": {g: _nanmean(err[idx]) for g, idx in self.groups.items()},
+            "stages": log,
+            "seconds_fit": round(time.perf_counter() - t_fit, 3),
+            "seconds": round(time.perf_counter() - start, 3),
+        }
+        return state, report
+
+    def params(self, state: FitState):
+        p = self.poser.params_of(state.rotations, state.transl, state.expression)
+        p.shape = self.shape.reshape(1, -1).expand(p.batch_size, -1).to(p.body_pose)
+        return p
+
+
+def _nanmean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return round(float(x.mean()), 3) if len(x) else None
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _subject_files(out: Path, body: BodyModel, shape: np.ndarray, gender: str) -> None:
+    if body.name == "anny":
+        import anny
+
+        meta = {
+            "format": SUBJECT_FORMAT, "version": SUBJECT_FORMAT_VERSION, "body_model": "anny",
+            "shape": [float(s) for s in shape], "gender": gender,
+            "anny_version": anny.__version__, "rig": "anny-jaw-105", "params_dir": "ANNY",
+            "frame": "xavatar (metres, Y up, +Z forward)", "registered_by": "xavatar register",
+        }  # fmt: skip
+        (out / "body_model.json").write_text(json.dumps(meta, indent=1))
+    else:
+        np.save(out / "mean_shape_smplx.npy", shape.astype(np.float32))
+    (out / "gender.txt").write_text(gender + "\n")
+
+
+def register_subject(
+    data: str | Path,
+    out: str | Path,
+    body: str = "anny",
+    body_model_dir: str | Path | None = None,
+    config: RegisterConfig | None = None,
+    detector: Detector | None = None,
+    regressor: LandmarkRegressor | None = None,
+    shape_from: str | Path | None = None,
+    frames: list[int] | None = None,
+    force: bool = False,
+) -> dict:
+    """Register every scan of ``data`` into a new subject folder ``out`` → the report.
+
+    ``detector`` defaults to MediaPipe Holistic, ``regressor`` to the detector's calibration on
+    the body model (:func:`~xavatar.register.calibrate.calibrate_landmarks`); ``frames``
+    restricts every take to those frame ids."""
+    config = config or RegisterConfig()
+    data, out = Path(data), Path(out)
+    takes = find_takes(data)
+    if frames is not None:
+        takes = [replace(t, frames=[f for f in t.frames if f in set(frames)]) for t in takes]
+        takes = [t for t in takes if t.frames]
+        if not takes:
+            raise DataError(f"none of the frames {frames[:5]} exists in {data}")
+    if out.resolve() == data.resolve() or data.resolve() in out.resolve().parents:
+        raise DataError("--out must not be inside --data (nothing is written into the input)")
+    require_empty_dir(out, force, "pass --force to write the registered subject into it anyway")
+    gender_file = data / "gender.txt"
+    gender = gender_file.read_text().strip() if gender_file.is_file() else "neutral"
+    if gender not in ("male", "female", "neutral"):
+        raise DataError(f"{gender_file}: expected male, female or neutral, got {gender!r}")
+    kwargs = {"gender": gender} if body == "smplx" else {}
+    model = create_body_model(body, body_model_dir, **kwargs)
+    if detector is None:
+        from xavatar.register.detect import MediapipeDetector
+
+        detector = MediapipeDetector()
+    calibration = {}
+    if regressor is None:
+        from xavatar.register.calibrate import calibrate_landmarks
+
+        regressor, calibration = calibrate_landmarks(model, detector)
+    registrar = Registrar(model, detector, regressor, config)
+    start = time.perf_counter()
+    # shape: from the minimally clothed subject if given, else the first frames of the input
+    shape_src = find_takes(Path(shape_from)) if shape_from is not None else takes
+    picks = [(t, f) for t in shape_src for f in t.frames][: max(1, config.shape_frames)]
+    if len(picks) > 1:  # spread over the takes' frames rather than the first few
+        pool = [(t, f) for t in shape_src for f in t.frames]
+        picks = [pool[i] for i in np.linspace(0, len(pool) - 1, len(picks)).round().astype(int)]
+    scans = []
+    for t, f in picks:
+        scan, colors = _load_scan(t, f)
+        scans.append((scan.vertices.astype(np.float64), scan.faces, colors))
+    shape_report = registrar.estimate_shape(scans)
+    out.mkdir(parents=True, exist_ok=True)
+    sub = "ANNY" if body == "anny" else "SMPLX"
+    shaped = create_body_model(body, body_model_dir, shape=registrar.shape, **kwargs)
+    _subject_files(out, shaped, registrar.shape.numpy(), gender)
+    frames_report = []
+    total = sum(len(t.frames) for t in takes)
+    bar = Progress(desc="register", total=total, unit="frame")
+    for t in takes:
+        dst = out / t.split / t.path.name
+        previous = None
+        for f in t.frames:
+            scan, colors = _load_scan(t, f)
+            state, rep = registrar.fit_frame(scan.vertices.astype(np.float64), scan.faces, colors,
+                                             previous)  # fmt: skip
+            previous = state
+            src_take = t.take()
+            _link_or_copy(src_take.mesh_file(f), dst / "meshes_pkl" / src_take.mesh_file(f).name)
+            if src_take.atlas_file(f).is_file():
+                _link_or_copy(src_take.atlas_file(f),
+                              dst / "meshes_pkl" / src_take.atlas_file(f).name)  # fmt: skip
+            params = registrar.params(state)
+            stem = dst / sub / f"mesh-f{f:05d}_{sub.lower()}"
+            stem.parent.mkdir(parents=True, exist_ok=True)
+            write_params_pkl(stem.with_suffix(".pkl"), params_to_file_dicts(params, shaped)[0])
+            params.shape = None
+            with torch.no_grad():
+                vertices = shaped(params).vertices[0].numpy()
+            trimesh.Trimesh(vertices, shaped.faces.numpy(), process=False).export(
+                stem.with_suffix(".ply")
+            )
+            frames_report.append({"split": t.split, "take": t.path.name, "frame": f, **rep})
+            bar.update(1)
+    bar.close()
+    seconds = time.perf_counter() - start
+    report = {
+        "body_model": body, "detector": detector.name, "config": asdict(config),
+        "input": str(data), "shape_from": None if shape_from is None else str(shape_from),
+        "calibration": calibration, "shape": shape_report, "frames": frames_report,
+        "seconds": round(seconds, 2),
+        "seconds_per_frame": round(sum(fr["seconds"] for fr in frames_report)
+                                   / max(len(frames_report), 1), 3),
+    }  # fmt: skip
+    (out / "register_report.json").write_text(json.dumps(report, indent=1, default=_json))
+    return report
+
+
+def _json(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+__all__ = ["RegisterConfig", "Registrar", "register_subject", "find_takes"]
