@@ -12,6 +12,7 @@ import tyro
 
 from xavatar.data.synth.config import SynthConfig
 from xavatar.errors import XAvatarError
+from xavatar.register.config import RegisterConfig
 
 log = logging.getLogger("xavatar")
 
@@ -255,7 +256,8 @@ def motion_import(
         body_model_dir: folder holding SMPLX_<GENDER>.npz (smplx only).
         like: a subject or run folder whose body shape (and so bone lengths) to use.
         fps: frame rate of the take (the source is resampled).
-        face: a Live Link Face CSV whose ARKit curves drive the face (anny only).
+        face: a Live Link Face CSV whose ARKit curves drive the face (anny: its 52 facial
+            actions; smplx: a least-squares map onto expression, jaw and eyes).
         force: overwrite the files of an earlier import in OUT.
     """
     from xavatar.motion.importer import import_motion
@@ -294,6 +296,44 @@ def motion_export(
                     force=force)  # fmt: skip
     log.info("motion export: %d frames of a %s take at %g fps, written to %s", r["frames"],
              r["body"], r["fps"], out)  # fmt: skip
+
+
+def register(
+    data: Path,
+    out: Path,
+    body: Literal["anny", "smplx"] = "anny",
+    body_model_dir: Path | None = None,
+    config: Annotated[RegisterConfig, tyro.conf.arg(name="")] = RegisterConfig(),  # noqa: B008
+    shape_from: Path | None = None,
+    frames: list[int] | None = None,
+    force: bool = False,
+) -> None:
+    """Fit the body model to a subject's own scans (registration, seed §1).
+
+    Renders every scan from a ring of virtual cameras, detects 2D body, hand and face landmarks
+    (MediaPipe Holistic: pip install 'xavatar[register]'), triangulates them, and fits the body
+    model in stages (orientation, body pose, scan surface, hands, face and expression).  Writes
+    a complete subject to OUT (scans linked, the estimated shape, per-frame parameter files and
+    registration meshes) on which xavatar train runs unchanged, and OUT/register_report.json.
+
+    Args:
+        data: a subject folder in the X-Humans layout with scans (train|test/TakeN/meshes_pkl)
+            and no registrations; gender.txt is used when present.  Nothing is written into it.
+        out: the registered subject folder to create (must be empty unless --force).
+        body: body model to fit: anny (default, offline) or smplx (needs --body-model-dir).
+        body_model_dir: folder holding SMPLX_<GENDER>.npz (smplx only).
+        shape_from: a minimally clothed subject folder of the same person to estimate the shape
+            from (default: the first frames of DATA).
+        frames: register only these frame ids of every take.
+        force: write into a non-empty OUT.
+    """
+    from xavatar.register.pipeline import register_subject
+
+    r = register_subject(data, out, body=body, body_model_dir=body_model_dir, config=config,
+                         shape_from=shape_from, frames=frames, force=force)  # fmt: skip
+    log.info("register: %d frames in %.0f s (%.1f s/frame), shape %s; written to %s",
+             len(r["frames"]), r["seconds"], r["seconds_per_frame"], r["shape"]["shape"],
+             out)  # fmt: skip
 
 
 MOTION_COMMANDS = {"import": motion_import, "export": motion_export}
@@ -402,8 +442,8 @@ def _usage(commands: dict[str, str]) -> str:
     )
 
 
-FUNCTIONS = {"body": body, "synth": synth, "animate": animate, "evaluate": evaluate, "demo": demo,
-             "view": view}  # fmt: skip
+FUNCTIONS = {"body": body, "synth": synth, "register": register, "animate": animate,
+             "evaluate": evaluate, "demo": demo, "view": view}  # fmt: skip
 #: Methods reachable as ``xavatar baseline NAME``.
 BASELINES = ("snarf", "smplx-d")
 
@@ -421,6 +461,7 @@ def _dispatch(argv: list[str]) -> None:
         "animate": _summary(animate),
         "evaluate": _summary(evaluate),
         "motion": "Import captured motion (BVH, AMASS npz, joints, ARKit CSV) or export a take.",
+        "register": _summary(register),
         "demo": _summary(demo),
         "view": _summary(view),
     }

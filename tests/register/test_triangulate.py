@@ -3,8 +3,8 @@ depth test hides points behind a surface."""
 
 import numpy as np
 
+from xavatar.register.triangulate import dlt, projection_matrix, triangulate, visible_in
 from xavatar.render.camera import Camera, orbit_cameras
-from xavatar.register.triangulate import projection_matrix, triangulate, visible_in
 
 
 def _cameras(n=6):
@@ -23,14 +23,15 @@ def test_dlt_recovers_known_points_and_rejects_an_outlier_view():
     clean = triangulate(pts, conf, proj)
     assert np.abs(clean.points - world).max() < 0.01  # < 1 cm at 3 m with 0.5 px noise
     assert clean.used.all()
-    # view 2 puts landmarks 0..4 80 px off (a left/right swap, say): that view is dropped for them
+    # views 2 and 3 put landmarks 0..4 80 px off (a left/right swap, say): outvoted, dropped
     bad = pts.copy()
     bad[2, :5] += 80.0
-    naive = triangulate(bad, conf, proj, max_error_px=1e9)  # no rejection
+    bad[3, :5] -= 60.0
+    naive = dlt(bad, conf, proj)  # no rejection
     robust = triangulate(bad, conf, proj, max_error_px=6.0)
-    assert np.linalg.norm(naive.points[:5] - world[:5], axis=1).min() > 0.02
+    assert np.linalg.norm(naive[:5] - world[:5], axis=1).min() > 0.02
     assert np.linalg.norm(robust.points[:5] - world[:5], axis=1).max() < 0.01
-    assert not robust.used[2, :5].any() and robust.used[:, 5:].all()
+    assert not robust.used[2:4, :5].any() and robust.used[:, 5:].all()
     assert (robust.error_px[:5] < 3).all()
 
 
@@ -43,10 +44,12 @@ def test_confidence_weights_and_too_few_views():
     conf[1:, 1] = 0.0  # landmark 1 seen by one view only
     pts[0, 0] += 40.0
     conf[0, 0] = 0.01  # a bad but nearly weightless detection barely moves the point
-    out = triangulate(pts, conf, proj, max_error_px=1e9)
-    assert np.linalg.norm(out.points[0] - world[0]) < 0.005
+    weighted = dlt(pts, conf, proj)
+    assert np.linalg.norm(weighted[0] - world[0]) < 0.005
+    out = triangulate(pts, conf, proj)  # and the robust vote drops that view altogether
+    assert np.linalg.norm(out.points[0] - world[0]) < 1e-6 and not out.used[0, 0]
     assert np.isnan(out.points[1]).all() and out.confidence[1] == 0 and not out.used[:, 1].any()
-    assert abs(out.confidence[0] - (0.01 + 3) / 4) < 1e-9
+    assert out.confidence[0] == 1.0
 
 
 def test_visibility_against_depth():

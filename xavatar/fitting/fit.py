@@ -73,8 +73,8 @@ class FitState:
     shape_offset: Tensor
 
     def detach(self) -> "FitState":
-        return FitState(*(t.detach().clone() for t in (self.rotations, self.transl,
-                                                          self.expression, self.shape_offset)))  # fmt: skip
+        values = (self.rotations, self.transl, self.expression, self.shape_offset)
+        return FitState(*(t.detach().clone() for t in values))
 
     def frames(self, index) -> "FitState":
         return FitState(self.rotations[index].clone(), self.transl[index].clone(),
@@ -181,6 +181,10 @@ class Fitter:
                                                regressor.weight, regressor.residual)  # fmt: skip
         self._matches: dict[int, tuple] = {}
         self._refresh = True
+        self.lever = _lever_arms(body).unsqueeze(-1)  # (J, 1) metres
+        self.prior_weight = secondary_bone_weights(body)  # (J,)
+        # part of each vertex for the surface terms: 0 body, 1 face (+ eyes/mouth), 2/3 hands
+        self.part_of = torch.where(body.part_labels == 4, 1, body.part_labels).long()
 
     # ---- the pieces of the energy ---------------------------------------------------------
     def pose(self, state: FitState, vertices: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -199,8 +203,9 @@ class Fitter:
             total = total + w * (c * gmof(d2[:, idx], sigma)).sum() / c.sum().clamp_min(1.0)
         return total
 
-    def surface_energy(self, vertices: Tensor, scans: list[ScanTarget], stage: Stage,
-                       sigma: float) -> Tensor:
+    def surface_energy(
+        self, vertices: Tensor, scans: list[ScanTarget], stage: Stage, sigma: float
+    ) -> Tensor:
         normals = vertex_normals(vertices.detach(), self.faces)
         total = vertices.new_zeros(())
         for b, scan in enumerate(scans):
@@ -212,12 +217,23 @@ class Fitter:
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
                 r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0
-                total = total + stage.body_to_scan * gmof(r * r, sigma).mean()
+                total = total + stage.body_to_scan * self._per_part(gmof(r * r, sigma), m_idx)
             if stage.scan_to_body > 0 and len(s_idx):
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
                 r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0
-                total = total + stage.scan_to_body * gmof(r * r, sigma).mean()
+                total = total + stage.scan_to_body * self._per_part(gmof(r * r, sigma), s_vi)
         return total / max(len(scans), 1)
+
+    def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
+        """Mean of per-pair values within each body part (body, face, each hand), summed: a
+        hand's few hundred pairs weigh as much as the body's thousands."""
+        part = self.part_of[vertex]
+        total = values.new_zeros(())
+        for k in range(4):
+            sel = part == k
+            if sel.any():
+                total = total + values[sel].mean()
+        return total
 
     def _match(self, v: Tensor, n: Tensor, scan: ScanTarget):
         """Closest-point pairs with compatible normals, both ways: body vertex → scan point
@@ -238,6 +254,7 @@ class Fitter:
         rot = state.rotations
         sq = rot.square().sum(-1)  # (B, J)
         b = rot.shape[0]
+        sq = sq * self.prior_weight
         e = stage.pose_prior * (sq * self.masks["body"][:, 0]).sum() / b
         hands = self.masks["left_hand"][:, 0] + self.masks["right_hand"][:, 0]
         e = e + stage.hand_prior * (sq * hands).sum() / b
@@ -246,15 +263,15 @@ class Fitter:
         e = e + stage.shape_prior * state.shape_offset.square().sum()
         return e
 
-    def penetration_energy(self, vertices: Tensor) -> Tensor:
-        """Vertices inside the capsule of a bone they are not skinned to (cm², mean)."""
+    def penetration_energy(self, vertices: Tensor, joints: Tensor) -> Tensor:
+        """Vertices (B, V, 3) inside the capsule of a bone (between posed joints (B, J, 3)) that
+        they are not skinned to: Σ depth² per vertex (cm²), mean over the tested vertices."""
         seg = self._segments
         if seg is None:
             return vertices.new_zeros(())
         joints_a, joints_b, radius, allowed, idx = seg
         v = vertices[:, idx]  # (B, N, 3) candidate vertices (arms, hands, legs)
-        _, posed_joints = self._last_joints
-        a, bb = posed_joints[:, joints_a], posed_joints[:, joints_b]  # (B, S, 3)
+        a, bb = joints[:, joints_a], joints[:, joints_b]  # (B, S, 3)
         ab = bb - a
         t = ((v.unsqueeze(2) - a.unsqueeze(1)) * ab.unsqueeze(1)).sum(-1)
         t = (t / ab.square().sum(-1).unsqueeze(1).clamp_min(1e-8)).clamp(0, 1)
@@ -279,55 +296,65 @@ class Fitter:
         confidence = torch.where(torch.isfinite(targets).all(-1), confidence, 0.0)
         log = []
         for stage in stages:
-            unknown = set(stage.free) - set(FREE)
-            if unknown:
-                raise ValueError(f"stage {stage.name}: unknown free parameters {sorted(unknown)}")
-            mask = sum((self.masks[k] for k in stage.free if k in self.masks),
-                       torch.zeros_like(self.masks["body"]))  # fmt: skip
-            tensors = {"rot": state.rotations, "transl": state.transl,
-                       "expr": state.expression, "shape": state.shape_offset}  # fmt: skip
-            train = [tensors["rot"]] if mask.any() else []
-            if "transl" in stage.free:
-                train.append(tensors["transl"])
-            if "expression" in stage.free:
-                train.append(tensors["expr"])
-            if "shape" in stage.free:
-                train.append(tensors["shape"])
-            for t in train:
-                t.requires_grad_(True)
-            start, first = time.perf_counter(), None
-            self._refresh = True
-
-            def closure():
-                nonlocal first
-                opt.zero_grad()
-                energy = self.energy(state, stage, targets, confidence, scans)
-                self._refresh = False
-                first = float(energy.detach()) if first is None else first
-                energy.backward()
-                if tensors["rot"].grad is not None:
-                    tensors["rot"].grad *= mask
-                return energy
-
-            if stage.optimizer == "lbfgs":
-                opt = torch.optim.LBFGS(train, lr=1.0, max_iter=10, history_size=20,
-                                        line_search_fn="strong_wolfe")  # fmt: skip
-            elif stage.optimizer == "adam":
-                opt = torch.optim.Adam(train, lr=stage.lr)
-            else:
-                raise ValueError(f"stage {stage.name}: unknown optimizer {stage.optimizer!r}")
-            for _ in range(stage.iterations):
-                self._refresh = True
-                opt.step(closure)
-                self._clamp_shape(state, stage)
-            self._refresh = True
-            with torch.no_grad():
-                last = float(self.energy(state, stage, targets, confidence, scans))
-            log.append({"stage": stage.name, "energy_start": first, "energy_end": last,
-                        "iterations": stage.iterations,
-                        "seconds": round(time.perf_counter() - start, 3)})  # fmt: skip
-            state = state.detach()
+            state, entry = self._run_stage(state, stage, targets, confidence, scans)
+            log.append(entry)
         return state, log
+
+    def _run_stage(self, state, stage, targets, confidence, scans) -> tuple[FitState, dict]:
+        unknown = set(stage.free) - set(FREE)
+        if unknown:
+            raise ValueError(f"stage {stage.name}: unknown free parameters {sorted(unknown)}")
+        mask = sum((self.masks[k] for k in stage.free if k in self.masks),
+                   torch.zeros_like(self.masks["body"]))  # fmt: skip
+        # rotations are optimised as u = θ · lever (metres of motion at the bone's far end),
+        # so a finger and the spine get gradients of the same scale (a diagonal
+        # preconditioner; without it L-BFGS crawls on the hands)
+        u = (state.rotations * self.lever).detach()
+        tensors = {"rot": u, "transl": state.transl,
+                   "expr": state.expression, "shape": state.shape_offset}  # fmt: skip
+        train = [tensors["rot"]] if mask.any() else []
+        if "transl" in stage.free:
+            train.append(tensors["transl"])
+        if "expression" in stage.free:
+            train.append(tensors["expr"])
+        if "shape" in stage.free:
+            train.append(tensors["shape"])
+        for t in train:
+            t.requires_grad_(True)
+        start, first = time.perf_counter(), None
+        self._refresh = True
+
+        def closure():
+            nonlocal first
+            opt.zero_grad()
+            state.rotations = u / self.lever
+            energy = self.energy(state, stage, targets, confidence, scans)
+            self._refresh = False
+            first = float(energy.detach()) if first is None else first
+            energy.backward()
+            if tensors["rot"].grad is not None:
+                tensors["rot"].grad *= mask
+            return energy
+
+        if stage.optimizer == "lbfgs":
+            opt = torch.optim.LBFGS(train, lr=1.0, max_iter=10, history_size=20,
+                                    line_search_fn="strong_wolfe")  # fmt: skip
+        elif stage.optimizer == "adam":
+            opt = torch.optim.Adam(train, lr=stage.lr)
+        else:
+            raise ValueError(f"stage {stage.name}: unknown optimizer {stage.optimizer!r}")
+        for _ in range(stage.iterations):
+            self._refresh = True
+            opt.step(closure)
+            self._clamp_shape(state, stage)
+        state.rotations = (u / self.lever).detach()
+        self._refresh = True
+        with torch.no_grad():
+            last = float(self.energy(state, stage, targets, confidence, scans))
+        entry = {"stage": stage.name, "energy_start": first, "energy_end": last,
+                 "iterations": stage.iterations,
+                 "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip
+        return state.detach(), entry
 
     def _clamp_shape(self, state: FitState, stage: Stage) -> None:
         if self.shape_bounds is None or "shape" not in stage.free:
@@ -345,13 +372,12 @@ class Fitter:
         else:
             vertices, joints = self.pose(state)
             lm = self.regressor(vertices, joints)
-        self._last_joints = (vertices, joints)
         sigma = self.sigma if stage.sigma_cm is None else stage.sigma_cm
         e = self.landmark_energy(lm, targets, confidence, stage.landmarks, sigma)
         if surface:
             e = e + self.surface_energy(vertices, scans, stage, sigma)
         if stage.penetration > 0:
-            e = e + stage.penetration * self.penetration_energy(vertices)
+            e = e + stage.penetration * self.penetration_energy(vertices, joints)
         return e + self.prior_energy(state, stage)
 
     # ---- initialisation ----------------------------------------------------------------------
@@ -376,7 +402,10 @@ class Fitter:
             lm = self.regressor(vertices, joints).numpy()
         root = self.poser.rest_joints[0].numpy()
         for b in range(targets.shape[0]):
-            ok = torso[(confidence[b, torso] > 0).numpy() & torch.isfinite(targets[b, torso]).all(-1).numpy()]
+            ok = torso[
+                (confidence[b, torso] > 0).numpy()
+                & torch.isfinite(targets[b, torso]).all(-1).numpy()
+            ]
             if len(ok) < 3:
                 continue
             r, t = kabsch(lm[b, ok].astype(np.float64), targets[b, ok].numpy().astype(np.float64))
@@ -384,6 +413,45 @@ class Fitter:
             state.rotations[b, 0] = matrix_to_axis_angle(torch.from_numpy(r).float())
             state.transl[b] = torch.from_numpy(t + r @ root - root).float()
         return state
+
+
+#: Prior weight of a body model's secondary bones relative to the main joints: Anny's twist
+#: halves of the limbs (upperarm02, …) and its metacarpals and toes only refine the skinning;
+#: a pose needs the main joint of each segment, so the fit should not split rotations
+#: between the two (which leaves landmarks unchanged but moves the skin).
+SECONDARY_WEIGHT = 200.0
+_ANNY_SECONDARY = ("upperarm02", "lowerarm02", "upperleg02", "lowerleg02", "metacarpal", "toe")
+
+
+def secondary_bone_weights(body: BodyModel) -> Tensor:
+    """(J,) per-bone weights of the pose prior: 1, or :data:`SECONDARY_WEIGHT` for Anny's
+    secondary bones (SMPL-X has none)."""
+    w = torch.ones(body.num_bones)
+    if body.name == "anny":
+        for j, name in enumerate(body.bone_names):
+            if name.startswith(_ANNY_SECONDARY):
+                w[j] = SECONDARY_WEIGHT
+    return w
+
+
+def _lever_arms(body: BodyModel, minimum: float = 0.02) -> Tensor:
+    """(J,) distance from each bone's head to the farthest canonical vertex it moves (the
+    vertices skinned to it or to a descendant), at least ``minimum`` metres."""
+    j = body.num_bones
+    owner = body.skinning_weights.argmax(1)
+    ancestors = torch.zeros(j, j, dtype=torch.bool)  # ancestors[a, d]: a is d or above it
+    for d in range(j):
+        a = d
+        while a >= 0:
+            ancestors[a, d] = True
+            a = body.parents[a]
+    cano_v, cano_j = body.canonical_vertices, body.canonical_joints
+    out = torch.full((j,), minimum)
+    for a in range(j):
+        moved = ancestors[a][owner]
+        if moved.any():
+            out[a] = max(minimum, float((cano_v[moved] - cano_j[a]).norm(dim=-1).max()))
+    return out
 
 
 def _bone_segments(body: BodyModel):
@@ -395,11 +463,17 @@ def _bone_segments(body: BodyModel):
     j_names = body.bone_names
     weights = body.skinning_weights
     dominant = weights.argmax(1)
-    children = {}
-    for j, p in enumerate(body.parents):
-        if p >= 0 and p not in children:
-            children[p] = j
     cano_j = body.canonical_joints
+    kids: dict[int, list[int]] = {}
+    for j, p in enumerate(body.parents):
+        if p >= 0:
+            kids.setdefault(p, []).append(j)
+    children = {}
+    for j, ks in kids.items():  # the child that continues the bone's direction (spine → neck)
+        p = body.parents[j]
+        axis = cano_j[j] - cano_j[p] if p >= 0 else torch.tensor([0.0, 1.0, 0.0])
+        children[j] = max(ks, key=lambda k: float(torch.nn.functional.cosine_similarity(
+            cano_j[k] - cano_j[j], axis, dim=0)))  # fmt: skip
     cano_v = body.canonical_vertices
     segments = []
     keys = ("upperarm", "lowerarm", "upperleg", "lowerleg", "elbow", "knee", "_shoulder",

@@ -58,8 +58,9 @@ class Poser(nn.Module):
             joint_basis = torch.zeros(e, *rest_joints.shape, dtype=dtype)
             for start in range(0, e, 16):  # unit expressions, a few per backend call
                 stop = min(start + 16, e)
-                batch = params_from_rotations(body, torch.zeros(stop - start, j, 3, dtype=dtype),
-                                              torch.zeros(stop - start, 3, dtype=dtype))  # fmt: skip
+                m = stop - start
+                batch = params_from_rotations(body, torch.zeros(m, j, 3, dtype=dtype),
+                                              torch.zeros(m, 3, dtype=dtype))  # fmt: skip
                 batch.expression = torch.eye(e, dtype=dtype)[start:stop]
                 if shape is not None:
                     batch.shape = zero.shape.expand(stop - start, -1)

@@ -60,7 +60,7 @@ def calibrate_landmarks(
     faces = body.faces.cpu().numpy()
     cameras = view_cameras(vertices, count=views, image_height=image_height,
                            image_width=round(image_height * 9 / 16))  # fmt: skip
-    located = locate_landmarks(render_views(vertices, faces, cameras), cameras, detector)
+    located = locate_landmarks(render_views(vertices, faces, cameras), cameras, detector, vertices)
     found = np.isfinite(located.points).all(1)
     if not found[LANDMARK_GROUPS["body"]].any():
         raise RegistrationError(

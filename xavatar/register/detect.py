@@ -432,3 +432,88 @@ class MediapipeDetector:
             right_hand=_landmark_array(result.right_hand_landmarks),
             face=_landmark_array(result.face_landmarks),
         )
+
+
+def _import_hands():
+    try:
+        from mediapipe.python.solutions import hands
+    except ImportError as e:  # the same install problems as holistic
+        reason = f"mediapipe cannot be imported ({e})"
+        raise MissingDependencyError(f"{reason}: {INSTALL_HINT}") from None
+    return hands
+
+
+def detect_hand_closeup(detector, image: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The 21 points (21, 2) pixels and a score of the hand nearest the centre of a close-up
+    image, or None.  Uses ``detector.detect_hand`` when the detector has one (close-ups of a
+    hand contain no body, which whole-body detectors need)."""
+    fn = getattr(detector, "detect_hand", None)
+    return None if fn is None else fn(image)
+
+
+def _detect_hand_mediapipe(self, image: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """MediaPipe Hands (``static_image_mode=True``, bundled full model, fresh instance) on a
+    hand close-up → the hand nearest the image centre: (21, 2) pixels and its handedness
+    score.  Which hand it is comes from the caller (the camera was aimed at it); MediaPipe's
+    own left/right label assumes a mirrored selfie and is not used."""
+    image = check_image(image)
+    height, width = image.shape[:2]
+    hands = _import_hands()
+    with hands.Hands(static_image_mode=True, max_num_hands=2, model_complexity=1,
+                     min_detection_confidence=0.3) as model:  # fmt: skip
+        result = model.process(image)
+    if not result.multi_hand_landmarks:
+        return None
+    best, best_d = None, np.inf
+    for lm, handed in zip(result.multi_hand_landmarks, result.multi_handedness, strict=True):
+        xy = np.array([(p.x * width, p.y * height) for p in lm.landmark])
+        d = np.linalg.norm(xy.mean(0) - np.array([width / 2, height / 2]))
+        if d < best_d:
+            best, best_d = (xy, float(handed.classification[0].score)), d
+    return best
+
+
+MediapipeDetector.detect_hand = _detect_hand_mediapipe
+
+
+def scan_key(vertices: np.ndarray) -> str:
+    """Content key of a scan's vertices (how :class:`ProjectingDetector` knows the frame)."""
+    import hashlib
+
+    return hashlib.sha1(np.ascontiguousarray(vertices, np.float32).tobytes()).hexdigest()
+
+
+class ProjectingDetector:
+    """A detector for synthetic data with known 3D landmarks: projects them into each view.
+
+    ``landmarks``: {:func:`scan_key` of a scan's vertices: (L, 3) world landmarks of that
+    frame}.  The registration calls :meth:`set_view` (camera, scan vertices) before each
+    :meth:`detect`; points behind the camera or outside the image are missing, the rest get
+    Gaussian pixel noise ``noise_px`` and confidence 1.  Separates fitting accuracy from
+    detector accuracy in tests and benchmarks.
+    """
+
+    name = "projection"
+
+    def __init__(self, landmarks: dict[str, np.ndarray], noise_px: float = 0.0, seed: int = 0):
+        self.landmarks = landmarks
+        self.noise_px = float(noise_px)
+        self.rng = np.random.default_rng(seed)
+        self._view = None
+
+    def set_view(self, camera, vertices: np.ndarray) -> None:
+        key = scan_key(vertices)
+        if key not in self.landmarks:
+            raise RegistrationError("ProjectingDetector: no landmarks known for this scan")
+        self._view = (camera, self.landmarks[key])
+
+    def detect(self, image: np.ndarray) -> Detection2D:
+        if self._view is None:
+            raise RegistrationError("ProjectingDetector.detect needs set_view() first")
+        camera, world = self._view
+        uv, z = camera.project(world)
+        uv = uv + self.rng.normal(0.0, self.noise_px, uv.shape) if self.noise_px > 0 else uv
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < camera.width)
+        ok &= uv[:, 1] < camera.height
+        points = np.where(ok[:, None], uv, np.nan)
+        return Detection2D(points, ok.astype(np.float64))

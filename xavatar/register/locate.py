@@ -27,14 +27,19 @@ def locate_landmarks(
     renders: list[RenderOutput],
     cameras: list[Camera],
     detector: Detector,
+    vertices: np.ndarray | None = None,
     iou_threshold: float = 0.3,
-    max_error_px: float = 12.0,
+    max_error_px: float = 8.0,
     occlusion_tolerance: float = 0.1,
 ) -> Located:
-    """Landmarks of :data:`~xavatar.register.detect.LANDMARKS` in 3D from rendered views."""
+    """Landmarks of :data:`~xavatar.register.detect.LANDMARKS` in 3D from rendered views of
+    the mesh with ``vertices`` (given to detectors that have a ``set_view`` hook)."""
     t0 = time.perf_counter()
     detections, hand_reports = [], []
-    for r in renders:
+    set_view = getattr(detector, "set_view", None)  # detectors that need the view (synthetic)
+    for cam, r in zip(cameras, renders, strict=True):
+        if set_view is not None:
+            set_view(cam, vertices)
         det, rep = filter_hands(detector.detect(r.color), iou_threshold=iou_threshold)
         detections.append(det)
         hand_reports.append(rep)
@@ -48,7 +53,9 @@ def locate_landmarks(
     final = triangulate(pts, conf * (seen | ~np.isfinite(first.points).all(1)), proj,
                         max_error_px=max_error_px)  # fmt: skip
     t2 = time.perf_counter()
-    found = {g: int(np.isfinite(final.points[idx]).all(1).sum()) for g, idx in LANDMARK_GROUPS.items()}
+    found = {
+        g: int(np.isfinite(final.points[idx]).all(1).sum()) for g, idx in LANDMARK_GROUPS.items()
+    }
     kept = {side: int(sum(1 for rep in hand_reports if side not in rep["dropped"]))
             for side in ("left_hand", "right_hand")}  # fmt: skip
     detected = {g: int(sum(d.found(g) > 0 for d in detections)) for g in LANDMARK_GROUPS}

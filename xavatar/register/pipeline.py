@@ -36,11 +36,12 @@ from xavatar.data.xhumans import (
     write_params_pkl,
 )
 from xavatar.errors import DataError, RegistrationError
-from xavatar.fitting.fit import Fitter, FitState, ScanTarget, Stage
+from xavatar.fitting.fit import FitState, Fitter, ScanTarget, Stage
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
 from xavatar.io import require_empty_dir
 from xavatar.progress import Progress
+from xavatar.register.config import RegisterConfig
 from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector
 from xavatar.register.locate import Located, locate_landmarks
 from xavatar.register.views import render_views, view_cameras
@@ -48,30 +49,6 @@ from xavatar.register.views import render_views, view_cameras
 _MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
 #: Torso landmarks for the rigid initialisation (Kabsch).
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
-
-
-@dataclass
-class RegisterConfig:
-    """Settings of ``xavatar register``."""
-
-    views: int = 8
-    """Virtual cameras on a ring around each scan."""
-    image_height: int = 960
-    """Render height in pixels (width 9/16 of it); MediaPipe gains nothing above ~960."""
-    iou_threshold: float = 0.3
-    """Per view, both hands are dropped when their boxes overlap more than this (seed §1)."""
-    max_error_px: float = 12.0
-    """A view whose reprojection error for a landmark exceeds this is dropped for it."""
-    shape_frames: int = 4
-    """Frames used to estimate the shape (from --shape-from, else the first frames)."""
-    shape_rounds: int = 2
-    """Re-linearisations of the shape model during shape estimation."""
-    iterations: float = 1.0
-    """Scale of every stage's iteration count (0.5: faster, less accurate)."""
-    warm_iterations: float = 0.6
-    """Further scale of the stages of frames that start from the previous frame."""
-    surface_samples: int = 6000
-    """Scan points of the scan → body term per frame."""
 
 
 def _stages(scale: float) -> list[Stage]:
@@ -87,7 +64,8 @@ def _stages(scale: float) -> list[Stage]:
         Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
         Stage("body", (*pose_free, "left_hand", "right_hand"), n(8), 0.03, allpts, sigma_cm=20,
               pose_prior=1e-2),
-        Stage("surface", (*pose_free, "left_hand", "right_hand"), n(6), 0.01, allpts, scan_to_body=2.0, body_to_scan=1.0,
+        Stage("surface", (*pose_free, "left_hand", "right_hand"), n(10), 0.01, allpts,
+              scan_to_body=2.0, body_to_scan=1.0,
               sigma_cm=3, pose_prior=1e-3, penetration=0.1),
         Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
               {"body": 1.0, "left_hand": 3.0, "right_hand": 3.0, "face": 1.0}, scan_to_body=2.0,
@@ -186,10 +164,11 @@ class Registrar:
                             image_width=round(c.image_height * 9 / 16))  # fmt: skip
         start = time.perf_counter()
         renders = render_views(vertices, faces, cams, vertex_colors=colors)
-        located = locate_landmarks(renders, cams, self.detector, c.iou_threshold, c.max_error_px)
-        located.report["seconds_render"] = round(time.perf_counter() - start
-                                                 - located.report["seconds_detect"]
-                                                 - located.report["seconds_triangulate"], 3)  # fmt: skip
+        located = locate_landmarks(renders, cams, self.detector, vertices, c.iou_threshold,
+                                   c.max_error_px)
+        rep = located.report
+        spent = time.perf_counter() - start - rep["seconds_detect"] - rep["seconds_triangulate"]
+        rep["seconds_render"] = round(spent, 3)
         return located
 
     def _targets(self, located: list[Located]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,10 +201,14 @@ class Registrar:
     def _require_body(self, located: list[Located], what: str) -> None:
         body_idx = self.groups["body"]
         if all(not np.isfinite(lc.points[body_idx]).all(1).any() for lc in located):
-            raise RegistrationError(f"no person found in any view of the {what} scans "
-                                    f"({self.detector.name} detected no body landmarks)")  # fmt: skip
+            raise RegistrationError(
+                f"no person found in any view of the {what} scans ({self.detector.name} "
+                "detected no body landmarks)"
+            )
 
-    def fit_frame(self, vertices, faces, colors, previous: FitState | None) -> tuple[FitState, dict]:
+    def fit_frame(
+        self, vertices, faces, colors, previous: FitState | None
+    ) -> tuple[FitState, dict]:
         """Register one scan; ``previous`` (the last frame's fit) is the starting point."""
         start = time.perf_counter()
         located = self.locate(vertices, faces, colors)
@@ -266,6 +249,8 @@ def _nanmean(x: np.ndarray) -> float | None:
 
 def _link_or_copy(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists() or dst.is_symlink():  # an earlier registration in OUT (--force)
+        dst.unlink()
     try:
         os.link(src, dst)
     except OSError:
@@ -320,6 +305,17 @@ def register_subject(
     gender = gender_file.read_text().strip() if gender_file.is_file() else "neutral"
     if gender not in ("male", "female", "neutral"):
         raise DataError(f"{gender_file}: expected male, female or neutral, got {gender!r}")
+    start = time.perf_counter()
+    # shape: from the minimally clothed subject if given, else the first frames of the input
+    shape_src = find_takes(Path(shape_from)) if shape_from is not None else takes
+    picks = [(t, f) for t in shape_src for f in t.frames][: max(1, config.shape_frames)]
+    if len(picks) > 1:  # spread over the takes' frames rather than the first few
+        pool = [(t, f) for t in shape_src for f in t.frames]
+        picks = [pool[i] for i in np.linspace(0, len(pool) - 1, len(picks)).round().astype(int)]
+    scans = []
+    for t, f in picks:
+        scan, colors = _load_scan(t, f)
+        scans.append((scan.vertices.astype(np.float64), scan.faces, colors))
     kwargs = {"gender": gender} if body == "smplx" else {}
     model = create_body_model(body, body_model_dir, **kwargs)
     if detector is None:
@@ -333,16 +329,6 @@ def register_subject(
         regressor, calibration = calibrate_landmarks(model, detector)
     registrar = Registrar(model, detector, regressor, config)
     start = time.perf_counter()
-    # shape: from the minimally clothed subject if given, else the first frames of the input
-    shape_src = find_takes(Path(shape_from)) if shape_from is not None else takes
-    picks = [(t, f) for t in shape_src for f in t.frames][: max(1, config.shape_frames)]
-    if len(picks) > 1:  # spread over the takes' frames rather than the first few
-        pool = [(t, f) for t in shape_src for f in t.frames]
-        picks = [pool[i] for i in np.linspace(0, len(pool) - 1, len(picks)).round().astype(int)]
-    scans = []
-    for t, f in picks:
-        scan, colors = _load_scan(t, f)
-        scans.append((scan.vertices.astype(np.float64), scan.faces, colors))
     shape_report = registrar.estimate_shape(scans)
     out.mkdir(parents=True, exist_ok=True)
     sub = "ANNY" if body == "anny" else "SMPLX"

@@ -66,32 +66,49 @@ def triangulate(
     points: np.ndarray,
     confidence: np.ndarray,
     projections: np.ndarray,
-    max_error_px: float = 12.0,
+    max_error_px: float = 8.0,
     min_views: int = 2,
 ) -> Triangulation:
-    """Confidence-weighted DLT, then repeatedly drop each landmark's worst view while its
-    reprojection error exceeds ``max_error_px`` and more than ``min_views`` views remain.
+    """Robust confidence-weighted triangulation of each landmark.
+
+    Every pair of views proposes a point (DLT); the proposal consistent with the most views
+    (reprojection error ≤ ``max_error_px``, counted with their confidences; ties: the smaller
+    mean error) wins, and the final point is the weighted DLT of its consistent views.  A
+    swapped or misplaced detection in some views is thus outvoted even when it is not the
+    single worst view.
 
     points (V, L, 2) pixels (NaN = not detected), confidence (V, L) in [0, 1], projections
     (V, 3, 4).
     """
     v, n = confidence.shape
     weights = np.where(np.isfinite(points).all(-1), confidence, 0.0)
-    for _ in range(max(v - min_views, 0)):
-        world = dlt(points, weights, projections)
-        err = np.where(weights > 0, reprojection_errors(world, points, projections), -1.0)
-        worst = err.argmax(0)
-        bad = (err.max(0) > max_error_px) & ((weights > 0).sum(0) > min_views)
-        if not bad.any():
-            break
-        weights[worst[bad], np.flatnonzero(bad)] = 0.0
-    world = dlt(points, weights, projections)
-    used = weights > 0
+    pairs = [(a, b) for a in range(v) for b in range(a + 1, v)]
+    best_score = np.full(n, -1.0)
+    best_err = np.full(n, np.inf)
+    best_inliers = np.zeros((v, n), bool)
+    for a, b in pairs:
+        w = np.zeros_like(weights)
+        w[[a, b]] = weights[[a, b]] > 0
+        both = (w[a] > 0) & (w[b] > 0)
+        if not both.any():
+            continue
+        world = dlt(points, w, projections)
+        err = reprojection_errors(world, points, projections)  # (V, L)
+        inl = (weights > 0) & (err <= max_error_px) & both[None]
+        score = (weights * inl).sum(0)
+        mean_err = np.where(inl, err, 0).sum(0) / np.maximum(inl.sum(0), 1)
+        tie = (np.abs(score - best_score) <= 1e-9) & (mean_err < best_err)
+        better = both & ((score > best_score + 1e-9) | tie)
+        best_score[better], best_err[better] = score[better], mean_err[better]
+        best_inliers[:, better] = inl[:, better]
+    final_w = np.where(best_inliers, weights, 0.0)
+    world = dlt(points, final_w, projections)
+    used = final_w > 0
     ok = used.sum(0) >= min_views
     err = reprojection_errors(world, points, projections)
     with np.errstate(invalid="ignore"):
-        mean_err = np.where(ok, (np.where(used, err, 0).sum(0)) / np.maximum(used.sum(0), 1), np.nan)
-        conf = np.where(ok, weights.sum(0) / np.maximum(used.sum(0), 1), 0.0)
+        mean_err = np.where(ok, np.where(used, err, 0).sum(0) / np.maximum(used.sum(0), 1), np.nan)
+        conf = np.where(ok, final_w.sum(0) / np.maximum(used.sum(0), 1), 0.0)
     world[~ok] = np.nan
     used[:, ~ok] = False
     return Triangulation(world, conf, mean_err, used)

@@ -25,7 +25,9 @@ def view_cameras(
     subject's height fills ``fill`` of the image height."""
     lo, hi = vertices.min(0), vertices.max(0)
     center = (lo + hi) / 2
-    half = max((hi[1] - lo[1]) / 2, 0.5 * max(hi[0] - lo[0], hi[2] - lo[2]) * image_height / image_width)
+    half = max(
+        (hi[1] - lo[1]) / 2, 0.5 * max(hi[0] - lo[0], hi[2] - lo[2]) * image_height / image_width
+    )
     radius = half / fill / math.tan(math.radians(fov_deg) / 2) + (hi[2] - lo[2]) / 2
     k, ext = orbit_cameras(center, radius=radius, count=count, width=image_width,
                            height_px=image_height, fov_deg=fov_deg)  # fmt: skip
@@ -45,5 +47,6 @@ def render_views(
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     if vertex_colors is None and atlas is None:
         vertex_colors = np.broadcast_to(np.array(SKIN, np.uint8), (len(vertices), 3))
+    white = (255, 255, 255)
     return [render_mesh(mesh, cam, vertex_colors=vertex_colors, face_uvs=face_uvs, atlas=atlas,
-                        shading="lambert", background=(255, 255, 255)) for cam in cameras]  # fmt: skip
+                        shading="lambert", background=white) for cam in cameras]  # fmt: skip

@@ -1,0 +1,91 @@
+"""The staged fitter: landmark regressor, robust kernel, Kabsch, stages lowering their energy and
+recovering a known pose, the penetration term."""
+
+import numpy as np
+import torch
+
+from tests.conftest import random_params
+from xavatar.fitting.fit import Fitter, ScanTarget, Stage, gmof, kabsch
+from xavatar.fitting.landmarks import fit_regressor
+from xavatar.fitting.poser import Poser
+
+
+def _landmarks(body, count=60, seed=0):
+    """A regressor over every 3rd joint and random canonical vertices."""
+    rng = np.random.default_rng(seed)
+    cano = body.canonical()
+    v, j = cano.vertices[0].numpy(), cano.joints[0].numpy()
+    pts = np.concatenate([j[::3], v[rng.choice(len(v), count, replace=False)]])
+    names = [f"p{i}" for i in range(len(pts))]
+    return fit_regressor(names, pts, v, j), v, j
+
+
+def test_regressor_reproduces_its_points_convexly(anny_body):
+    reg, v, j = _landmarks(anny_body)
+    w = reg.weight.numpy()
+    assert (w >= 0).all() and np.allclose(w.sum(1), 1, atol=1e-6)
+    assert reg.residual.max() < 1e-4  # joints and vertices are in their own candidate pools
+    out = reg(torch.from_numpy(v)[None].float(), torch.from_numpy(j)[None].float())[0].numpy()
+    assert np.abs(out[:3] - j[::3][:3]).max() < 1e-4
+    # an interior point between two vertices gets their midpoint combination
+    mid = (v[0] + v[1]) / 2
+    r2 = fit_regressor(["m"], mid[None], v, j)
+    assert r2.residual[0] < 1e-3
+
+
+def test_gmof_and_kabsch_by_hand():
+    r2 = torch.tensor([0.0, 1.0, 4.0, 1e6])
+    assert torch.allclose(gmof(r2, 2.0), torch.tensor([0.0, 4 / 5, 16 / 8, 4 * 1e6 / (4 + 1e6)]))
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(10, 3))
+    c, s = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    r, t = kabsch(a, a @ rot.T + [1.0, 2.0, 3.0])
+    assert np.allclose(r, rot, atol=1e-9) and np.allclose(t, [1, 2, 3], atol=1e-9)
+
+
+def test_stages_lower_their_energy_and_recover_a_known_pose(anny_body):
+    body = anny_body
+    params = random_params(body, batch_size=1, scale=0.15, expression=False)
+    params.global_orient[:] = torch.tensor([0.0, 0.8, 0.0])
+    params.transl[:] = torch.tensor([0.3, 0.9, -0.2])
+    reg, _, _ = _landmarks(body)
+    with torch.no_grad():
+        truth = body(params)
+        targets = reg(truth.vertices, truth.joints)
+    conf = torch.ones(targets.shape[:2])
+    poser = Poser(body)
+    groups = {"all": np.arange(targets.shape[1])}
+    fitter = Fitter(body, poser, reg, groups)
+    scan = ScanTarget.from_mesh(truth.vertices[0].numpy(), body.faces.numpy(), 3000)
+    state = fitter.align(fitter.initial_state(1), targets, conf, np.arange(targets.shape[1]))
+    every = ("global", "transl", "body", "left_hand", "right_hand", "jaw")
+    stages = [
+        Stage("global", ("global", "transl"), 3, landmarks={"all": 1.0}, sigma_cm=30),
+        Stage("pose", every, 8, landmarks={"all": 1.0}, sigma_cm=30, pose_prior=1e-4),
+        Stage("surface", every, 4, landmarks={"all": 1.0}, scan_to_body=1.0, body_to_scan=1.0,
+              sigma_cm=3, pose_prior=1e-4),
+    ]  # fmt: skip
+    state, log = fitter.run(state, stages, targets, conf, [scan])
+    for entry in log:
+        assert entry["energy_end"] < entry["energy_start"], entry
+    with torch.no_grad():
+        v, j = fitter.pose(state)
+        lm_err = (reg(v, j) - targets).norm(dim=-1).mean().item()
+        v_err = (v - truth.vertices).norm(dim=-1).mean().item()
+    assert lm_err < 0.005 and v_err < 0.01, (lm_err, v_err)
+
+
+def test_penetration_term_sees_a_hand_inside_the_torso(anny_body):
+    body = anny_body
+    poser = Poser(body)
+    reg, _, _ = _landmarks(body, count=5)
+    fitter = Fitter(body, poser, reg, {"all": np.arange(5)})
+    state = fitter.initial_state(1)
+    with torch.no_grad():
+        rest = fitter.penetration_energy(*fitter.pose(state))
+        # swing the left upper arm down and across: the forearm passes through the torso
+        arm = body.bone_names.index("upperarm01.L")
+        state.rotations[0, arm] = torch.tensor([0.0, 0.0, -2.2])
+        folded = fitter.penetration_energy(*fitter.pose(state))
+    assert rest < 1e-3 and folded > 0.1, (float(rest), float(folded))

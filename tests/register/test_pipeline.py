@@ -1,0 +1,125 @@
+"""``xavatar register`` end to end on a synthetic subject with a projecting detector (known 3D
+landmarks), then training on the result; and its one-line errors on bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from tests.conftest import small_config
+from xavatar.cli import main
+from xavatar.data.params import read_take_params
+from xavatar.data.subject_body import open_subject_body
+from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.errors import DataError, RegistrationError
+from xavatar.fitting.landmarks import fit_regressor
+from xavatar.register.config import RegisterConfig
+from xavatar.register.detect import LANDMARKS, Detection2D, ProjectingDetector, scan_key
+from xavatar.register.pipeline import register_subject
+
+TINY = RegisterConfig(views=4, image_height=240, iterations=0.5, shape_frames=2, shape_rounds=1,
+                      surface_samples=2000)  # fmt: skip
+
+
+def _regressor(body):
+    cano = body.canonical()
+    v, j = cano.vertices[0].numpy(), cano.joints[0].numpy()
+    rng = np.random.default_rng(0)
+    # body landmarks at joints, hands and face at joints + vertices of those parts
+    pts = np.concatenate([j[:: max(1, len(j) // 40)][:40],
+                          v[rng.choice(len(v), len(LANDMARKS) - 40, replace=False)]])  # fmt: skip
+    return fit_regressor(list(LANDMARKS), pts[: len(LANDMARKS)], v, j)
+
+
+@pytest.fixture(scope="module")
+def registered(minimal_subject, tmp_path_factory):
+    truth = Subject.open(minimal_subject)
+    true_body = open_subject_body(truth, None, None)
+    reg = _regressor(true_body)
+    known = {}
+    for split in ("train", "test"):
+        for take in truth.all_takes(split):
+            params = read_take_params(take, true_body)
+            with torch.no_grad():
+                out = true_body(params)
+                lm = reg(out.vertices, out.joints).numpy()
+            for i, f in enumerate(take.frames):
+                known[scan_key(read_scan_pkl(take.mesh_file(f)).vertices.astype(np.float64))] = lm[i]
+    before = sorted(p.relative_to(minimal_subject) for p in Path(minimal_subject).rglob("*"))
+    out = tmp_path_factory.mktemp("registered") / "subject"
+    report = register_subject(minimal_subject, out, config=TINY,
+                              detector=ProjectingDetector(known), regressor=reg)  # fmt: skip
+    after = sorted(p.relative_to(minimal_subject) for p in Path(minimal_subject).rglob("*"))
+    assert before == after  # nothing written into the input
+    return truth, out, report
+
+
+def test_register_recovers_the_true_registration(registered):
+    truth, out, report = registered
+    subject = Subject.open(out)  # a complete subject in the input's layout
+    assert subject.body_model == "anny"
+    assert sorted(t.path.name for t in subject.all_takes("train")) == ["Take1"]
+    errors = []
+    for split in ("train", "test"):
+        for take, mine in zip(truth.all_takes(split), subject.all_takes(split), strict=True):
+            assert mine.frames == take.frames
+            for f in take.frames:
+                a = trimesh.load(take.registration_ply(f), process=False).vertices
+                b = trimesh.load(mine.registration_ply(f), process=False).vertices
+                errors.append(np.linalg.norm(a - b, axis=1).mean())
+    assert np.mean(errors) < 0.015, errors  # mean per-vertex error < 1.5 cm at test sizes
+    assert np.abs(subject.shape - truth.shape).max() < 0.25
+    rep = json.loads((out / "register_report.json").read_text())
+    frame = rep["frames"][0]
+    assert frame["landmarks"]["body"] >= 18 and frame["reprojection_px"] < 1.0
+    assert {s["stage"] for s in frame["stages"]} == {"global", "body", "surface", "hands", "face"}
+    for key in ("seconds_render", "seconds_detect", "seconds_fit", "landmark_error_mm"):
+        assert key in frame
+    assert report["seconds_per_frame"] > 0
+
+
+@pytest.mark.slow
+def test_training_runs_on_our_registrations(registered, tmp_path):
+    from xavatar.methods import get_method
+
+    _, out, _ = registered
+    method = get_method("xavatar")
+    config = small_config("xavatar", train__steps=2)
+    method.fit(out, tmp_path / "run", config)
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert len(log) >= 3  # header + 2 steps
+
+
+class _Nobody:
+    name = "nobody"
+
+    def detect(self, image):
+        return Detection2D.empty()
+
+
+def test_bad_inputs_get_one_line_errors(minimal_subject, tmp_path, capsys):
+    reg = _regressor(open_subject_body(Subject.open(minimal_subject), None, None))
+    with pytest.raises(RegistrationError, match="no person found"):
+        register_subject(minimal_subject, tmp_path / "a", config=TINY, detector=_Nobody(),
+                         regressor=reg)  # fmt: skip
+    empty = tmp_path / "empty" / "train" / "Take1" / "meshes_pkl"
+    empty.mkdir(parents=True)
+    with pytest.raises(DataError, match="empty take"):
+        register_subject(tmp_path / "empty", tmp_path / "b", detector=_Nobody(), regressor=reg)
+    with pytest.raises(DataError, match="inside --data"):
+        register_subject(minimal_subject, Path(minimal_subject) / "out", detector=_Nobody(),
+                         regressor=reg)  # fmt: skip
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    assert main(["register", "--data", str(minimal_subject), "--out", str(busy)]) == 2
+    assert "not empty" in capsys.readouterr().err and (busy / "keep.txt").read_text() == "mine"
+    bad = tmp_path / "bad" / "train" / "Take1" / "meshes_pkl"
+    bad.mkdir(parents=True)
+    (bad / "mesh-f00001.pkl").write_bytes(b"not a pickle")
+    assert main(["register", "--data", str(tmp_path / "bad"), "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mesh-f00001.pkl" in err[0]
