@@ -17,7 +17,7 @@ class RegisterConfig:
     """A view whose reprojection error for a landmark exceeds this is dropped for it."""
     shape_frames: int = 4
     """Frames used to estimate the shape (from --shape-from, else the first frames)."""
-    shape_rounds: int = 2
+    shape_rounds: int = 3
     """Re-linearisations of the shape model during shape estimation."""
     iterations: float = 1.0
     """Scale of every stage's iteration count (0.5: faster, less accurate)."""

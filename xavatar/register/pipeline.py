@@ -78,13 +78,23 @@ def _stages(scale: float) -> list[Stage]:
 
 
 def _shape_stages(scale: float) -> list[Stage]:
+    """One round of shape estimation: pose against the surface at the current shape, then the
+    shape alone (poses held), then both."""
+
     def n(k: int) -> int:
         return max(1, round(k * scale))
 
-    everything = ("global", "transl", "body", "left_hand", "right_hand", "shape")
-    groups = {"body": 1.0, "left_hand": 1.0, "right_hand": 1.0, "face": 1.0}
-    return [Stage("shape", everything, n(8), 0.01, groups, scan_to_body=2.0, body_to_scan=1.0,
-                  sigma_cm=3, pose_prior=1e-3, shape_prior=1e-3)]  # fmt: skip
+    pose = ("global", "transl", "body", "left_hand", "right_hand")
+    # the shape is read off the surface; landmarks (whose definitions carry a few cm of
+    # detector bias at hips and shoulders) only keep the pose in place
+    groups = {"body": 0.2, "left_hand": 0.2, "right_hand": 0.2, "face": 0.2}
+    surface = {"scan_to_body": 2.0, "body_to_scan": 1.0, "sigma_cm": 3, "pose_prior": 1e-3,
+               "shape_prior": 1e-3}  # fmt: skip
+    return [
+        Stage("shape_pose", pose, n(6), 0.01, groups, **surface),
+        Stage("shape", ("shape",), n(6), 0.01, groups, **surface),
+        Stage("shape_joint", (*pose, "shape"), n(6), 0.01, groups, **surface),
+    ]
 
 
 # ---- input -----------------------------------------------------------------------------------
