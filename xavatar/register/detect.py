@@ -15,6 +15,9 @@ landed on one hand), or a hand lies far from the body's wrist of the same side.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -339,6 +342,25 @@ class Detector(Protocol):
 INSTALL_HINT = "pip install 'xavatar[register]'"
 
 
+@contextlib.contextmanager
+def _quiet_native_logs():
+    """Silence MediaPipe's C++ log lines (TFLite / absl warnings written straight to file
+    descriptor 2) for the duration of a call; Python-level errors still propagate."""
+    if os.environ.get("XAVATAR_MEDIAPIPE_LOGS"):
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def _import_holistic():
     """MediaPipe's legacy Holistic solution module, or a one-line error saying what to install."""
     try:
@@ -409,7 +431,7 @@ class MediapipeDetector:
         image = check_image(image)
         height, width = image.shape[:2]
         start = time.perf_counter()
-        with self._holistic.Holistic(
+        with _quiet_native_logs(), self._holistic.Holistic(
             static_image_mode=True,
             model_complexity=1,
             smooth_landmarks=False,
@@ -432,48 +454,6 @@ class MediapipeDetector:
             right_hand=_landmark_array(result.right_hand_landmarks),
             face=_landmark_array(result.face_landmarks),
         )
-
-
-def _import_hands():
-    try:
-        from mediapipe.python.solutions import hands
-    except ImportError as e:  # the same install problems as holistic
-        reason = f"mediapipe cannot be imported ({e})"
-        raise MissingDependencyError(f"{reason}: {INSTALL_HINT}") from None
-    return hands
-
-
-def detect_hand_closeup(detector, image: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """The 21 points (21, 2) pixels and a score of the hand nearest the centre of a close-up
-    image, or None.  Uses ``detector.detect_hand`` when the detector has one (close-ups of a
-    hand contain no body, which whole-body detectors need)."""
-    fn = getattr(detector, "detect_hand", None)
-    return None if fn is None else fn(image)
-
-
-def _detect_hand_mediapipe(self, image: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """MediaPipe Hands (``static_image_mode=True``, bundled full model, fresh instance) on a
-    hand close-up → the hand nearest the image centre: (21, 2) pixels and its handedness
-    score.  Which hand it is comes from the caller (the camera was aimed at it); MediaPipe's
-    own left/right label assumes a mirrored selfie and is not used."""
-    image = check_image(image)
-    height, width = image.shape[:2]
-    hands = _import_hands()
-    with hands.Hands(static_image_mode=True, max_num_hands=2, model_complexity=1,
-                     min_detection_confidence=0.3) as model:  # fmt: skip
-        result = model.process(image)
-    if not result.multi_hand_landmarks:
-        return None
-    best, best_d = None, np.inf
-    for lm, handed in zip(result.multi_hand_landmarks, result.multi_handedness, strict=True):
-        xy = np.array([(p.x * width, p.y * height) for p in lm.landmark])
-        d = np.linalg.norm(xy.mean(0) - np.array([width / 2, height / 2]))
-        if d < best_d:
-            best, best_d = (xy, float(handed.classification[0].score)), d
-    return best
-
-
-MediapipeDetector.detect_hand = _detect_hand_mediapipe
 
 
 def scan_key(vertices: np.ndarray) -> str:
