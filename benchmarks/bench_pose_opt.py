@@ -15,7 +15,7 @@ Part labels come from the noise-free subject's registrations (its scans are byte
 Also reports how far the noisy and the refined poses are from the true ones (mean joint-rotation
 and joint-position errors).  Writes benchmarks/results/pose_opt.json.
 
-    python benchmarks/bench_pose_opt.py [--steps 120] [--frames 6] [--noise-deg 2] [--note TEXT]
+    python benchmarks/bench_pose_opt.py [--steps 140] [--frames 4] [--noise-deg 2] [--note TEXT]
 """
 
 import argparse
@@ -57,8 +57,8 @@ def _params(files, body):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=6, help="train frames (one take)")
-    ap.add_argument("--steps", type=int, default=120, help="training steps of each run")
+    ap.add_argument("--frames", type=int, default=4, help="train frames (one take)")
+    ap.add_argument("--steps", type=int, default=140, help="training steps of each run")
     ap.add_argument("--points", type=int, default=1000, help="points per frame")
     ap.add_argument("--noise-deg", type=float, default=2.0, help="rotation noise std (deg)")
     ap.add_argument("--pose-lr", type=float, default=None, help="default: the preset's")
@@ -79,14 +79,15 @@ def main() -> None:
         for name, noise in (("clean", 0.0), ("noisy", args.noise_deg)):
             t = time.perf_counter()
             cfg = SynthConfig(minimal=True, train_takes=1, test_takes=1, frames=args.frames,
-                              test_frames=2, atlas_size=128, seed=0, pose_noise_deg=noise)  # fmt: skip
+                              test_frames=2, atlas_size=128, pose_noise_deg=noise)  # fmt: skip
             synthesize_subject(root / name, cfg, force=True)
             subjects[name] = root / name
             timings[f"synth_{name}_s"] = time.perf_counter() - t
         method = get_method("xavatar")
         overrides = {"train.steps": args.steps, "train.points_per_frame": args.points,
                      "train.rgb_start": args.steps, "train.val_points": 500,
-                     "train.val_every": args.steps, "train.checkpoint_every": args.steps}  # fmt: skip
+                     "train.val_every": args.steps, "train.checkpoint_every": args.steps,
+                     "train.color_points": 1, "train.pose_decay_steps": args.steps}  # fmt: skip
         runs = {"no_noise": ("clean", False), "no_pose_opt": ("noisy", False),
                 "pose_opt": ("noisy", True)}  # fmt: skip
         summaries = {}
@@ -102,8 +103,9 @@ def main() -> None:
             print(f"trained {name}: {method.describe(summaries[name])}")  # noqa: T201
         noisy_take = Subject.open(subjects["noisy"]).takes["train"][0]
         clean_take = Subject.open(subjects["clean"]).takes["train"][0]
+        refined_dir = refined_take(root / "runs" / "pose_opt", noisy_take.name)
         motions = {"no_noise": clean_take.path, "no_pose_opt": noisy_take.path,
-                   "pose_opt": refined_take(root / "runs" / "pose_opt", noisy_take.name)}  # fmt: skip
+                   "pose_opt": refined_dir}  # fmt: skip
         preds = root / "pred"
         # the noisy registration meshes as predictions
         (preds / "noisy_input" / noisy_take.name).mkdir(parents=True, exist_ok=True)
@@ -140,13 +142,15 @@ def main() -> None:
         "refined_joint_positions_closer_than_noisy": poses["refined"]["joint_position_mm"]
         < poses["noisy_input"]["joint_position_mm"],
     }
-    print(f"{'':46s} {'CD All':>7s} {'Hands':>7s} {'Face':>7s} {'MAX All':>8s} {'Hands':>7s} "
-          f"{'NC All':>7s} {'Hands':>6s} {'IoU All':>7s} {'Hands':>6s}")  # fmt: skip  # noqa: T201
+    heads = ("CD All", "Hands", "Face", "MAX All", "Hands", "NC All", "Hands", "IoU All", "Hands")
+    print(f"{'':46s} {' '.join(f'{h:>7s}' for h in heads)}")  # noqa: T201
     for k, label in ROWS.items():
         m = means[k]
-        print(f"{label:46s} {m['all/cd']:7.2f} {m['hands/cd']:7.2f} {m['face/cd']:7.2f} "  # noqa: T201
-              f"{m['all/cd_max']:8.2f} {m['hands/cd_max']:7.2f} {m['all/nc']:7.3f} "
-              f"{m['hands/nc']:6.3f} {m['all/iou_volume']:7.3f} {m['hands/iou_volume']:6.3f}")  # fmt: skip
+        cells = [f"{m[k]:7.2f}" for k in ("all/cd", "hands/cd", "face/cd", "all/cd_max",
+                                          "hands/cd_max")]  # fmt: skip
+        cells += [f"{m[k]:7.3f}" for k in ("all/nc", "hands/nc", "all/iou_volume",
+                                           "hands/iou_volume")]  # fmt: skip
+        print(f"{label:46s} {' '.join(cells)}")  # noqa: T201
     for k, e in poses.items():
         print(f"poses {k}: joint angle {e['joint_angle_deg']:.2f}° (fingers "  # noqa: T201
               f"{e['hand_joint_angle_deg']:.2f}°), joint position {e['joint_position_mm']:.1f} mm "

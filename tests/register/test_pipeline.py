@@ -20,8 +20,11 @@ from xavatar.register.config import RegisterConfig
 from xavatar.register.detect import LANDMARKS, Detection2D, ProjectingDetector, scan_key
 from xavatar.register.pipeline import register_subject
 
-TINY = RegisterConfig(views=4, image_height=240, iterations=0.5, shape_frames=2, shape_rounds=1,
-                      surface_samples=2000)  # fmt: skip
+TINY = RegisterConfig(views=4, image_height=240, iterations=0.4, warm_iterations=0.5,
+                      shape_frames=2, shape_rounds=1, surface_samples=1500)  # fmt: skip
+#: Structure-only runs (layout, colours, the SMPL-X path): the least work running every stage.
+SMOKE = RegisterConfig(views=3, image_height=160, iterations=0.1, warm_iterations=1.0,
+                       shape_frames=1, shape_rounds=1, surface_samples=500)  # fmt: skip
 
 
 def _regressor(body):
@@ -47,7 +50,7 @@ def registered(minimal_subject, tmp_path_factory):
                 out = true_body(params)
                 lm = reg(out.vertices, out.joints).numpy()
             for i, f in enumerate(take.frames):
-                known[scan_key(read_scan_pkl(take.mesh_file(f)).vertices.astype(np.float64))] = lm[i]
+                known[scan_key(read_scan_pkl(take.mesh_file(f)).vertices)] = lm[i]
     before = sorted(p.relative_to(minimal_subject) for p in Path(minimal_subject).rglob("*"))
     out = tmp_path_factory.mktemp("registered") / "subject"
     report = register_subject(minimal_subject, out, config=TINY,
@@ -123,3 +126,58 @@ def test_bad_inputs_get_one_line_errors(minimal_subject, tmp_path, capsys):
     assert main(["register", "--data", str(tmp_path / "bad"), "--out", str(tmp_path / "c")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "mesh-f00001.pkl" in err[0]
+
+
+def test_plain_mesh_folders_are_registered_with_their_colours(minimal_subject, tmp_path):
+    truth = Subject.open(minimal_subject)
+    true_body = open_subject_body(truth, None, None)
+    reg = _regressor(true_body)
+    take = truth.all_takes("train")[0]
+    params = read_take_params(take, true_body)
+    with torch.no_grad():
+        out = true_body(params)
+        lm = reg(out.vertices, out.joints).numpy()
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    known, colours = {}, []
+    for i, f in enumerate(take.frames[:2]):
+        scan = read_scan_pkl(take.mesh_file(f))
+        rgb = take.scan_colors(f, scan)
+        colours.append(rgb)
+        trimesh.Trimesh(scan.vertices, scan.faces, vertex_colors=rgb, process=False).export(
+            plain / f"scan_{i:03d}.ply"
+        )
+        known[scan_key(scan.vertices)] = lm[i]
+    dst = tmp_path / "subject"
+    report = register_subject(plain, dst, config=SMOKE, detector=ProjectingDetector(known),
+                              regressor=reg)  # fmt: skip
+    subject = Subject.open(dst)
+    (mine,) = subject.all_takes("train")
+    assert mine.frames == [1, 2] and report["frames"][1]["source"].endswith("scan_001.ply")
+    for f, rgb in zip(mine.frames, colours, strict=True):
+        scan = read_scan_pkl(mine.mesh_file(f))
+        assert np.array_equal(mine.scan_colors(f, scan), rgb)  # colours survive exactly
+
+
+def test_smplx_registration_writes_an_smplx_subject(minimal_subject, smplx_dir, smplx_body,
+                                                     tmp_path):  # fmt: skip
+    """The SMPL-X path end to end (landmarks: the true Anny landmarks seen as SMPL-X ones, so
+    only the layout is checked, not the accuracy)."""
+    truth = Subject.open(minimal_subject)
+    true_body = open_subject_body(truth, None, None)
+    reg_anny, reg_smplx = _regressor(true_body), _regressor(smplx_body)
+    known = {}
+    for take in truth.all_takes("train") + truth.all_takes("test"):
+        with torch.no_grad():
+            out = true_body(read_take_params(take, true_body)[0])
+            lm = reg_anny(out.vertices, out.joints).numpy()[0]
+        known[scan_key(read_scan_pkl(take.mesh_file(take.frames[0])).vertices)] = lm
+    dst = tmp_path / "smplx_subject"
+    register_subject(minimal_subject, dst, body="smplx", body_model_dir=smplx_dir, config=SMOKE,
+                     detector=ProjectingDetector(known), regressor=reg_smplx,
+                     frames=[1])  # fmt: skip
+    subject = Subject.open(dst)
+    assert subject.body_model == "smplx" and subject.shape.shape == (10,)
+    (mine,) = subject.all_takes("train")
+    assert mine.params_file(mine.frames[0]).name == "mesh-f00001_smplx.pkl"
+    assert np.isfinite(trimesh.load(mine.registration_ply(1), process=False).vertices).all()

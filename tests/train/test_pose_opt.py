@@ -103,26 +103,31 @@ def test_offsets_receive_gradients_through_the_deformer(noisy_subject):
     assert fd == pytest.approx(analytic, rel=0.05), (fd, analytic)
 
 
-def test_clean_registrations_do_not_drift(clean_subject, tmp_path):
-    """Zero noise: after a few steps the refined poses stay within a fraction of a degree and
-    a millimetre of the registration; the refined files are the registration's with only the
-    optimised fields changed, in a take folder animate reads."""
-    out = tmp_path / "run"
+def test_clean_registrations_do_not_drift(clean_subject, noisy_subject, tmp_path):
+    """Zero noise: after a few steps (the preset's schedule) the refined joints stay within a
+    millimetre or so of the registration, while the same run on the noisy subject moves them
+    several times as far; the refined files are the registration's with only the optimised
+    fields changed."""
     steps = 4
-    s = XAVATAR.fit(clean_subject, out, small_config(train__steps=steps,
-                                                     train__optimize_poses=True))  # fmt: skip
-    subject = Subject.open(clean_subject)
-    body = open_subject_body(subject, None, None)
-    take = subject.takes["train"][0]
-    reg = read_take_params(take, body)
-    refined = _read_take(refined_take(out, take.name) / "ANNY", take, body)
-    for k in ("global_orient", "transl", "eye_pose"):
-        assert torch.equal(getattr(refined, k), getattr(reg, k)), k
-    e = pose_errors(body, refined, reg)
-    bound = steps * 1e-3 * 3**0.5  # Adam moves a value by ≤ lr a step
-    assert 0 < s["pose_offsets"]["max_deg"] <= np.rad2deg(bound) + 1e-3
-    assert e["joint_angle_deg"] < 0.1 and e["joint_position_mm"] < 1.0, e
-    assert "pose_prior" in _rows(out / "log.csv")[0]
+    config = small_config(train__steps=steps, train__optimize_poses=True)
+    c = config.train
+    # Adam moves a value by about its learning rate a step (here: the warm-up's)
+    budget = sum(c.pose_lr * min(1, (k + 1) / c.warmup_steps) for k in range(steps))
+    moved = {}
+    for name, data in (("clean", clean_subject), ("noisy", noisy_subject)):
+        s = XAVATAR.fit(data, tmp_path / name, config)
+        subject = Subject.open(data)
+        body = open_subject_body(subject, None, None)
+        take = subject.takes["train"][0]
+        reg = read_take_params(take, body)
+        refined = _read_take(refined_take(tmp_path / name, take.name) / "ANNY", take, body)
+        for k in ("global_orient", "transl", "eye_pose"):
+            assert torch.equal(getattr(refined, k), getattr(reg, k)), k
+        moved[name] = pose_errors(body, refined, reg)
+        assert 0 < s["pose_offsets"]["max_deg"] <= np.rad2deg(budget * 3**0.5) * 1.5
+    assert moved["clean"]["joint_position_mm"] < 1.5, moved
+    assert moved["noisy"]["joint_position_mm"] > 2.5 * moved["clean"]["joint_position_mm"], moved
+    assert "pose_prior" in _rows(tmp_path / "clean" / "log.csv")[0]
 
 
 def test_resume_restores_the_offsets_exactly(noisy_subject, tmp_path):
@@ -155,7 +160,8 @@ def test_noisy_poses_move_toward_the_truth(noisy_subject, tmp_path):
     """With 3° noise per joint axis, a few steps of joint optimisation bring the posed joints
     closer to the true ones (true_params/ of the synthetic take)."""
     out = tmp_path / "run"
-    config = small_config(train__steps=8, train__optimize_poses=True, train__pose_lr=1e-2)
+    config = small_config(train__steps=8, train__optimize_poses=True, train__pose_lr=5e-3,
+                          train__warmup_steps=0)  # fmt: skip
     XAVATAR.fit(noisy_subject, out, config)
     subject = Subject.open(noisy_subject)
     body = open_subject_body(subject, None, None)

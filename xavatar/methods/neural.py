@@ -112,10 +112,17 @@ class NeuralMethod:
 
     def describe(self, s: dict) -> str:
         acc = f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a"
+        poses = s.get("pose_offsets")
+        refined = (
+            f", refined poses (joint offsets mean {poses['mean_deg']:.2f}°, max "
+            f"{poses['max_deg']:.2f}°) in {poses['refined_params']}"
+            if poses
+            else ""
+        )
         return (
             f"{s['steps']} steps, {s['seconds']:.1f} s, median {s['s_per_it'] or 0:.2f} s/it, "
             f"loss {s['first_loss'] or 0:.4f} → {s['last_loss'] or 0:.4f}, "
-            f"held-out accuracy {acc}"
+            f"held-out accuracy {acc}{refined}"
         )
 
     def load(self, run, record: RunRecord, device: str = "cpu") -> NeuralAnimatable:

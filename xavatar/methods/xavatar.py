@@ -45,6 +45,7 @@ QUICK = NeuralConfig(
         checkpoint_every=100,
         val_every=100,
         val_points=3000,
+        pose_decay_steps=400,
     ),
 )
 

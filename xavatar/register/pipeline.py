@@ -13,6 +13,7 @@ meshes) on which ``xavatar train`` runs unchanged, plus ``register_report.json``
 """
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -26,6 +27,7 @@ import trimesh
 
 from xavatar.body import create_body_model
 from xavatar.body.base import BodyModel
+from xavatar.data.meshes import MESH_SUFFIXES, read_colored_mesh, vertex_color_atlas
 from xavatar.data.params import params_to_file_dicts
 from xavatar.data.xhumans import (
     SPLITS,
@@ -33,7 +35,9 @@ from xavatar.data.xhumans import (
     SUBJECT_FORMAT_VERSION,
     Take,
     read_scan_pkl,
+    write_atlas_pkl,
     write_params_pkl,
+    write_scan_pkl,
 )
 from xavatar.errors import DataError, RegistrationError
 from xavatar.fitting.fit import FitState, Fitter, ScanTarget, Stage
@@ -46,6 +50,7 @@ from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector
 from xavatar.register.locate import Located, locate_landmarks
 from xavatar.register.views import render_views, view_cameras
 
+log = logging.getLogger(__name__)
 _MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
 #: Torso landmarks for the rigid initialisation (Kabsch).
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
@@ -102,44 +107,91 @@ def _shape_stages(scale: float) -> list[Stage]:
 
 @dataclass
 class InputTake:
+    """A take to register: X-Humans scans (``meshes_pkl/``) or, with ``files``, plain mesh files
+    (frame i = the i-th file in name order)."""
+
     split: str
     path: Path
     frames: list[int]
+    files: list[Path] | None = None
 
     def take(self) -> Take:
         return Take(self.path, self.split, self.frames, "NONE")
 
 
+def _mesh_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+
+
 def find_takes(root: Path) -> list[InputTake]:
-    """The takes of an X-Humans-layout folder of scans (``train|test/TakeN/meshes_pkl``)."""
+    """The takes of a folder of scans: the X-Humans layout (``train|test/TakeN/meshes_pkl``), or
+    plain ``.ply`` / ``.obj`` meshes in ``train|test/TAKE/``, in ``TAKE/`` folders (train
+    takes) or directly in ``root`` (one train take, ``Take1``)."""
     if not root.is_dir():
         raise DataError(f"--data {root} does not exist or is not a folder")
     takes = []
-    for split in SPLITS:
-        if not (root / split).is_dir():
-            continue
+    splits = [s for s in SPLITS if (root / s).is_dir()]
+    if not splits:  # a plain folder: TAKE/ subfolders or the meshes themselves
+        subs = [p for p in sorted(root.iterdir()) if p.is_dir() and _mesh_files(p)]
+        if _mesh_files(root):
+            return [InputTake("train", root / "Take1", list(range(1, len(_mesh_files(root)) + 1)),
+                              _mesh_files(root))]  # fmt: skip
+        takes = [InputTake("train", p, list(range(1, len(_mesh_files(p)) + 1)), _mesh_files(p))
+                 for p in subs]  # fmt: skip
+    for split in splits:
         for take_dir in sorted(p for p in (root / split).iterdir() if p.is_dir()):
             meshes = take_dir / "meshes_pkl"
             if not meshes.is_dir():
-                raise DataError(f"{take_dir}: missing meshes_pkl/ folder")
+                files = _mesh_files(take_dir)
+                if files:
+                    takes.append(InputTake(split, take_dir, list(range(1, len(files) + 1)), files))
+                    continue
+                raise DataError(f"{take_dir}: missing meshes_pkl/ folder (or .ply/.obj meshes)")
             frames = sorted(int(m.group(1)) for p in meshes.iterdir()
                             if (m := _MESH_RE.match(p.name)))  # fmt: skip
             if not frames:
                 raise DataError(f"{meshes}: an empty take (no mesh-fXXXXX.pkl scans)")
             takes.append(InputTake(split, take_dir, frames))
     if not takes:
-        raise DataError(f"{root} has no train/ or test/ take folders with meshes_pkl/ scans")
+        raise DataError(
+            f"{root} has no takes: expected train|test/TakeN/meshes_pkl/ scans (X-Humans layout) "
+            "or folders of .ply/.obj meshes"
+        )
     return takes
 
 
 def _load_scan(take: InputTake, frame: int):
-    t = take.take()
-    scan = read_scan_pkl(t.mesh_file(frame))  # DataError on corrupt files
-    colors = t.scan_colors(frame, scan)
+    """(ScanMesh, vertex colours or None) of one frame."""
+    if take.files is not None:
+        scan, colors = read_colored_mesh(take.files[frame - 1])
+        source = take.files[frame - 1]
+    else:
+        t = take.take()
+        source = t.mesh_file(frame)
+        scan = read_scan_pkl(source)  # DataError on corrupt files
+        colors = t.scan_colors(frame, scan)
     if len(scan.faces) == 0 or len(scan.vertices) < 100:
-        raise DataError(f"{t.mesh_file(frame)}: not a usable mesh ({len(scan.vertices)} vertices, "
+        raise DataError(f"{source}: not a usable mesh ({len(scan.vertices)} vertices, "
                         f"{len(scan.faces)} faces)")  # fmt: skip
     return scan, colors
+
+
+def _write_scan(take: InputTake, frame: int, dst: Path, scan, colors) -> None:
+    """The frame's scan in the output take: linked from an X-Humans input, converted (pkl +
+    one-texel-per-vertex atlas) from a plain mesh."""
+    meshes = dst / "meshes_pkl"
+    if take.files is None:
+        src = take.take()
+        _link_or_copy(src.mesh_file(frame), meshes / src.mesh_file(frame).name)
+        if src.atlas_file(frame).is_file():
+            _link_or_copy(src.atlas_file(frame), meshes / src.atlas_file(frame).name)
+        return
+    meshes.mkdir(parents=True, exist_ok=True)
+    if colors is not None:
+        uvs, atlas = vertex_color_atlas(colors)
+        scan = replace(scan, uvs=uvs)
+        write_atlas_pkl(meshes / f"atlas-f{frame:05d}.pkl", atlas)
+    write_scan_pkl(meshes / f"mesh-f{frame:05d}.pkl", scan)
 
 
 # ---- the registration ---------------------------------------------------------------------------
@@ -257,6 +309,22 @@ def _nanmean(x: np.ndarray) -> float | None:
     return round(float(x.mean()), 3) if len(x) else None
 
 
+def _smplx_gender(body_model_dir, gender: str) -> str:
+    """The subject's gendered SMPL-X model if its file is there, else the neutral one."""
+    from xavatar.body.smplx_backend import find_smplx_file
+    from xavatar.errors import BodyModelError
+
+    if gender == "neutral":
+        return gender
+    try:
+        find_smplx_file(body_model_dir, gender)
+        return gender
+    except BodyModelError:
+        log.warning("register: no %s SMPL-X model in %s; using the neutral one", gender,
+                    body_model_dir)  # fmt: skip
+        return "neutral"
+
+
 def _link_or_copy(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     if dst.exists() or dst.is_symlink():  # an earlier registration in OUT (--force)
@@ -326,7 +394,7 @@ def register_subject(
     for t, f in picks:
         scan, colors = _load_scan(t, f)
         scans.append((scan.vertices.astype(np.float64), scan.faces, colors))
-    kwargs = {"gender": gender} if body == "smplx" else {}
+    kwargs = {"gender": _smplx_gender(body_model_dir, gender)} if body == "smplx" else {}
     model = create_body_model(body, body_model_dir, **kwargs)
     if detector is None:
         from xavatar.register.detect import MediapipeDetector
@@ -355,11 +423,7 @@ def register_subject(
             state, rep = registrar.fit_frame(scan.vertices.astype(np.float64), scan.faces, colors,
                                              previous)  # fmt: skip
             previous = state
-            src_take = t.take()
-            _link_or_copy(src_take.mesh_file(f), dst / "meshes_pkl" / src_take.mesh_file(f).name)
-            if src_take.atlas_file(f).is_file():
-                _link_or_copy(src_take.atlas_file(f),
-                              dst / "meshes_pkl" / src_take.atlas_file(f).name)  # fmt: skip
+            _write_scan(t, f, dst, scan, colors)
             params = registrar.params(state)
             stem = dst / sub / f"mesh-f{f:05d}_{sub.lower()}"
             stem.parent.mkdir(parents=True, exist_ok=True)
@@ -370,7 +434,9 @@ def register_subject(
             trimesh.Trimesh(vertices, shaped.faces.numpy(), process=False).export(
                 stem.with_suffix(".ply")
             )
-            frames_report.append({"split": t.split, "take": t.path.name, "frame": f, **rep})
+            source = {} if t.files is None else {"source": str(t.files[f - 1])}
+            frames_report.append({"split": t.split, "take": t.path.name, "frame": f, **source,
+                                  **rep})  # fmt: skip
             bar.update(1)
     bar.close()
     seconds = time.perf_counter() - start

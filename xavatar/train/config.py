@@ -85,8 +85,12 @@ class TrainConfig:
     expressions from the registration (seed §5.6, for noisy registrations); the hand samples
     then come from the scan instead of the registration, and the refined parameters are
     written to RUN/refined_params/<split>/<Take>/ in the subject's parameter format."""
-    pose_lr: float = 1e-3
+    pose_lr: float = 3e-3
     """Adam learning rate of the pose offsets (with optimize_poses)."""
+    pose_decay_steps: int = 45_000
+    """Steps over which the pose learning rate decays along a cosine to 1 % of pose_lr, then
+    stays there (0: constant).  A constant rate leaves the poses jittering at its noise floor.
+    A step count of its own, not train.steps, so that a resumed run continues exactly."""
     lambda_pose_prior: float = 1.0
     """Weight of the prior that keeps the offsets near the registration: per frame the sum of
     squared offsets (radians for rotations, weights for expressions), averaged over frames."""

@@ -17,6 +17,7 @@ folder (checks, config, logs, checkpoints).
 import csv
 import json
 import logging
+import math
 import os
 import time
 from contextlib import contextmanager
@@ -319,9 +320,11 @@ class Trainer:
         else:
             cond = torch.stack([f.cond for f in fs]).to(self.device)
             tfs = torch.stack([f.tfs for f in fs]).to(self.device)
-        if c.warmup_steps:
-            for group, lr in zip(self.opt.param_groups, self.base_lrs, strict=True):
-                group["lr"] = lr * min(1.0, (step + 1) / c.warmup_steps)
+        warm = min(1.0, (step + 1) / c.warmup_steps) if c.warmup_steps else 1.0
+        for group, lr, factor in zip(self.opt.param_groups, self.base_lrs,
+                                     (warm, warm * pose_decay(step, c.pose_decay_steps)),
+                                     strict=False):  # fmt: skip
+            group["lr"] = lr * factor
         terms = self.step_module(batch, cond, tfs, step)
         if self.poses is not None:
             terms["pose_prior"] = self.poses.prior()
@@ -416,6 +419,15 @@ class Trainer:
         angles = self.poses.offset_angles().rad2deg()
         return {"mean_deg": float(angles.mean()), "max_deg": float(angles.max()),
                 "refined_params": str(self.out / REFINED_DIR)}  # fmt: skip
+
+
+def pose_decay(step: int, steps: int, final: float = 0.01) -> float:
+    """Factor of the pose learning rate at ``step``: a cosine from 1 to ``final`` over
+    ``steps`` steps, then ``final`` (1 throughout when ``steps`` is 0)."""
+    if steps <= 0:
+        return 1.0
+    t = min(step / steps, 1.0)
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
 
 
 def _to(batch: PointBatch, dev: torch.device) -> PointBatch:
