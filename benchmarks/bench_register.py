@@ -1,6 +1,6 @@
 """Registration accuracy and cost on synthetic subjects whose true registration is known.
 
-    python benchmarks/bench_register.py [--frames 3] [--threads 2] [--subjects minimal,clothed,noisy]
+    python benchmarks/bench_register.py [--frames 3] [--threads 2] [--subjects minimal,clothed]
 
 Synthesises small subjects (``synth --minimal``; the clothed demo subject with a skirt; the
 same with ``--noise-mm 2 --holes 5``), registers them with ``xavatar register``'s pipeline and

@@ -61,7 +61,7 @@ def test_poser_gradients_match_finite_differences(anny_body):
         plus, minus = rot.detach().clone(), rot.detach().clone()
         plus[0, j, axis] += eps
         minus[0, j, axis] -= eps
-        fd = (poser(plus, params.transl.double(), params.expression.double(), vertices=pick)[0].sum()
-              - poser(minus, params.transl.double(), params.expression.double(),
-                      vertices=pick)[0].sum()) / (2 * eps)  # fmt: skip
+        tr, ex = params.transl.double(), params.expression.double()
+        fd = (poser(plus, tr, ex, vertices=pick)[0].sum()
+              - poser(minus, tr, ex, vertices=pick)[0].sum()) / (2 * eps)  # fmt: skip
         assert abs(fd.item() - rot.grad[0, j, axis].item()) < 1e-5 * max(1.0, abs(fd.item()))
