@@ -24,9 +24,11 @@ def test_pose_condition_ignores_the_expression(anny_body):
             for prm in avatar.shape_net.parameters():  # geometric init ignores the condition
                 prm.normal_(0, 0.5)
             occ = avatar.canonical_occupancy(x, cond)
-        assert torch.equal(occ[0], occ[1]) == same, condition
+        # equal up to GEMM rounding (rows of one batch may round differently): 3e-8 seen
+        gap = (occ[0] - occ[1]).abs().max().item()
+        assert (gap < 1e-6) if same else (gap > 1e-4), (condition, gap)
         # the body-pose part still matters for both
         other = cond.clone()
         other[:, :3] += 0.5
         with torch.no_grad():
-            assert not torch.equal(avatar.canonical_occupancy(x, other), occ)
+            assert (avatar.canonical_occupancy(x, other) - occ).abs().max() > 1e-4
