@@ -38,21 +38,12 @@ def params_from_rotations(
     b = rotations.shape[0]
     p = body.zero_params(b)
     rotations = rotations.to(p.body_pose)
-    if body.name == "anny":
-        p.global_orient = rotations[:, 0].clone()
-        p.body_pose = rotations[:, body.body_bones].reshape(b, -1).clone()
-        p.left_hand_pose = rotations[:, body.left_hand_bones].reshape(b, -1).clone()
-        p.right_hand_pose = rotations[:, body.right_hand_bones].reshape(b, -1).clone()
-        p.jaw_pose = rotations[:, body.jaw_bone].clone()
-        p.eye_pose = rotations[:, body.eye_bones].reshape(b, -1).clone()
-    else:
+    for field, bones in bone_fields(body).items():
+        setattr(p, field, rotations[:, bones].reshape(b, -1).clone())
+    if body.name != "anny":  # SMPL-X hand poses are relative to the hand mean
         mean = body.hands_mean.to(p.body_pose)
-        p.global_orient = rotations[:, 0].clone()
-        p.body_pose = rotations[:, 1:22].reshape(b, -1).clone()
-        p.jaw_pose = rotations[:, 22].clone()
-        p.eye_pose = rotations[:, 23:25].reshape(b, -1).clone()
-        p.left_hand_pose = rotations[:, 25:40].reshape(b, -1) - mean[:45]
-        p.right_hand_pose = rotations[:, 40:55].reshape(b, -1) - mean[45:]
+        p.left_hand_pose = p.left_hand_pose - mean[:45]
+        p.right_hand_pose = p.right_hand_pose - mean[45:]
     p.transl = transl.to(p.body_pose).clone()
     if expression is not None:
         p.expression = expression.to(p.body_pose).clone()

@@ -76,10 +76,6 @@ class FitState:
         values = (self.rotations, self.transl, self.expression, self.shape_offset)
         return FitState(*(t.detach().clone() for t in values))
 
-    def frames(self, index) -> "FitState":
-        return FitState(self.rotations[index].clone(), self.transl[index].clone(),
-                        self.expression[index].clone(), self.shape_offset.clone())  # fmt: skip
-
 
 @dataclass
 class ScanTarget:

@@ -383,7 +383,6 @@ def register_subject(
     gender = gender_file.read_text().strip() if gender_file.is_file() else "neutral"
     if gender not in ("male", "female", "neutral"):
         raise DataError(f"{gender_file}: expected male, female or neutral, got {gender!r}")
-    start = time.perf_counter()
     # shape: from the minimally clothed subject if given, else the first frames of the input
     shape_src = find_takes(Path(shape_from)) if shape_from is not None else takes
     picks = [(t, f) for t in shape_src for f in t.frames][: max(1, config.shape_frames)]

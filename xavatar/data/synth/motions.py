@@ -18,6 +18,7 @@ import torch
 from xavatar.body.anny_backend import AnnyBody
 from xavatar.body.base import BodyParams
 from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
+from xavatar.body.pose import params_from_rotations
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -243,14 +244,6 @@ def take_poses(rig: Rig, spec: TakeSpec, frames: int, seed: int) -> list[Pose]:
 
 def poses_to_params(body: AnnyBody, poses: list[Pose]) -> BodyParams:
     rot = torch.from_numpy(np.stack([p.rotations for p in poses])).float()
-    b = len(poses)
-    params = body.zero_params(b)
-    params.global_orient = rot[:, 0].clone()
-    params.body_pose = rot[:, body.body_bones].reshape(b, -1).clone()
-    params.left_hand_pose = rot[:, body.left_hand_bones].reshape(b, -1).clone()
-    params.right_hand_pose = rot[:, body.right_hand_bones].reshape(b, -1).clone()
-    params.jaw_pose = rot[:, body.jaw_bone].clone()
-    params.eye_pose = rot[:, body.eye_bones].reshape(b, -1).clone()
-    params.expression = torch.from_numpy(np.stack([p.expression for p in poses])).float()
-    params.transl = torch.from_numpy(np.stack([p.transl for p in poses])).float()
-    return params
+    expression = torch.from_numpy(np.stack([p.expression for p in poses])).float()
+    transl = torch.from_numpy(np.stack([p.transl for p in poses])).float()
+    return params_from_rotations(body, rot, transl, expression)
