@@ -62,6 +62,7 @@ def _describe(body_model):
 def demo(
     out: Path = Path("demo_out"),
     quick: bool = False,
+    rgbd: bool = False,
     force: bool = False,
 ) -> None:
     """The main job on the embedded default (no downloads, CPU is enough).
@@ -76,11 +77,14 @@ def demo(
         out: output folder (a folder of an earlier demo is refreshed; any other non-empty
             folder needs --force, and then only the demo's own entries are replaced).
         quick: a smaller subject and shorter training (≤ 15 min on 2 CPU cores).
+        rgbd: the RGB-D comparison (seed Tab. 9): the same subject with one colour + depth
+            render per frame; X-Avatar and PINA learn from the renders alone and are measured
+            on the full test scans (--quick: ≤ 20 min on 2 CPU cores).
         force: write into a non-empty folder that holds no earlier demo.
     """
     from xavatar.demo import demo_settings, run_demo
 
-    r = run_demo(out, demo_settings(quick), force=force)
+    r = run_demo(out, demo_settings(quick, rgbd), force=force)
     for c in r["claims"]:
         log.info("%s: %.2f vs %.2f mm — %s", c["claim"], c["x_avatar"], c["baseline"],
                  "holds" if c["holds"] else "does NOT hold")  # fmt: skip
@@ -374,10 +378,16 @@ def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
     method = get_method(method_name)
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=method.default_preset)
+    pre.add_argument("--mode", default="scan")
     pre.add_argument("--resume", action="store_true")
     pre.add_argument("--out")
     known, _ = pre.parse_known_args(argv)
-    default = method.default_args(known.preset)
+    if hasattr(method, "rgbd_presets"):  # a neural method: --mode picks the preset set
+        if known.mode not in ("scan", "rgbd"):
+            raise XAvatarError(f"unknown --mode {known.mode!r}; choose scan or rgbd")
+        default = method.default_args(known.preset, known.mode)
+    else:
+        default = method.default_args(known.preset)
     if known.resume and any(a == "--preset" or a.startswith("--preset=") for a in argv):
         raise XAvatarError("--resume continues a run with its own settings; leave out --preset")
     if known.resume and known.out:
@@ -446,6 +456,8 @@ FUNCTIONS = {"body": body, "synth": synth, "register": register, "animate": anim
              "evaluate": evaluate, "demo": demo, "view": view}  # fmt: skip
 #: Methods reachable as ``xavatar baseline NAME``.
 BASELINES = ("snarf", "smplx-d")
+#: ``xavatar baseline pina``: SNARF's configuration in RGB-D mode (seed Tab. 9).
+PINA = "pina"
 
 
 def _summary(fn) -> str:
@@ -456,8 +468,8 @@ def _dispatch(argv: list[str]) -> None:
     commands = {
         "body": _summary(body),
         "synth": _summary(synth),
-        "train": "Learn an X-Avatar from a subject's posed scans (every preset field is a flag).",
-        "baseline": f"Fit a baseline of the paper's comparison ({', '.join(BASELINES)}).",
+        "train": "Learn an X-Avatar from posed scans or RGB-D (every preset field is a flag).",
+        "baseline": f"Fit a baseline of the paper's comparison ({', '.join(BASELINES)}, {PINA}).",
         "animate": _summary(animate),
         "evaluate": _summary(evaluate),
         "motion": "Import captured motion (BVH, AMASS npz, joints, ARKit CSV) or export a take.",
@@ -477,8 +489,13 @@ def _dispatch(argv: list[str]) -> None:
         from xavatar.methods import get_method
 
         choices = {n: get_method(n).description for n in BASELINES}
+        choices[PINA] = "PINA baseline (RGB-D, seed Tab. 9): xavatar baseline snarf --mode rgbd"
         name = _subcommand("baseline", "baseline", choices, rest)
-        if name is not None:
+        if name == PINA:
+            if any(a == "--mode" or a.startswith("--mode=") for a in rest[1:]):
+                raise XAvatarError("baseline pina is RGB-D only; leave out --mode")
+            _fit_command("snarf", ["--mode", "rgbd", *rest[1:]], "xavatar baseline pina")
+        elif name is not None:
             _fit_command(name, rest[1:], f"xavatar baseline {name}")
     elif cmd == "motion":
         _motion_command(rest)

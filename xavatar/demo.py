@@ -4,10 +4,14 @@ synthesise a subject → fit every registered method (:data:`xavatar.methods.MET
 SNARF, X-Avatar) → animate each on the unseen test takes → evaluate → render frames side by side
 with the ground truth → report.
 
+``--rgbd`` (seed Tab. 9): the same subject with one colour + depth render per frame; X-Avatar
+and PINA (SNARF in RGB-D mode) learn from those renders alone and are measured on the full
+test scans.
+
 Output folder::
 
     OUT/subject/                  the synthetic subject (X-Humans layout)
-    OUT/runs/{xavatar,snarf,smplx-d}/
+    OUT/runs/{xavatar,snarf,smplx-d}/   (--rgbd: xavatar and snarf, the latter being PINA)
     OUT/pred/<method>/<Take>/NNNN_def.ply
     OUT/metrics/<method>.json     (+ .npz per-frame arrays)
     OUT/renders/*.png             GT | SMPLX+D | SNARF | X-Avatar
@@ -59,6 +63,9 @@ class DemoSettings:
     overrides: dict = field(default_factory=dict)
     """Config fields changed for every method that has them, as dotted names (e.g.
     {"train.points_per_frame": 500} for both neural methods)."""
+    rgbd: bool = False
+    """The RGB-D comparison: the neural methods in RGB-D mode (X-Avatar vs PINA), trained on
+    the subject's renders (``synth.rgbd`` must be on)."""
 
 
 DEMO_PRESETS = {
@@ -79,6 +86,31 @@ DEMO_PRESETS = {
 }
 
 
+#: The RGB-D demo: the scan demo's subject and budget, plus one colour + depth render per frame
+#: (half the official 800 × 1200 size in the quick one).  The RGB-D presets sample 1500 cloud
+#: points per frame; the scan demos' point-count override does not apply to them.
+RGBD_DEMO_PRESETS = {
+    name: replace(
+        p,
+        synth=replace(p.synth, rgbd=True, image_scale=0.5 if name == "quick" else 1.0),
+        overrides={k: v for k, v in p.overrides.items() if k != "train.points_per_frame"},
+        rgbd=True,
+    )  # fmt: skip
+    for name, p in DEMO_PRESETS.items()
+}
+
+
+def demo_methods(settings: "DemoSettings") -> list[tuple[str, str, object, str]]:
+    """(run key, display name, method, mode) of every method the demo compares, baselines
+    first: all registered methods on scans, or the neural ones in RGB-D mode."""
+    from xavatar.methods import METHODS
+
+    if not settings.rgbd:
+        return [(key, m.display_name, m, "scan") for key, m in METHODS.items()]
+    return [(key, m.rgbd_display_name, m, "rgbd") for key, m in METHODS.items()
+            if hasattr(m, "rgbd_presets")]  # fmt: skip
+
+
 def _prepare(out: Path, force: bool) -> None:
     marker = out / MARKER
     if out.exists() and not out.is_dir():
@@ -97,12 +129,14 @@ def _prepare(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def method_config(method, settings: DemoSettings):
-    """A method's config in the demo: its preset of the demo's name (or its default), the
-    demo's step count where it trains in steps, and the demo's overrides where they apply."""
+def method_config(method, settings: DemoSettings, mode: str = "scan"):
+    """A method's config in the demo: its preset of the demo's name (or its default) for
+    ``mode``, the demo's step count where it trains in steps, and the demo's overrides where
+    they apply."""
     from xavatar.methods import set_fields
 
-    config = method.config(settings.preset if settings.preset in method.presets else None)
+    preset = settings.preset if settings.preset in method.presets else None
+    config = method.config(preset, mode) if mode != "scan" else method.config(preset)
     steps = {"train.steps": settings.steps, "train.val_every": settings.steps}
     set_fields(config, {**steps, **settings.overrides}, strict=False)
     return config
@@ -140,15 +174,17 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     from xavatar.data.synth.subject import synthesize_subject
     from xavatar.data.xhumans import Subject
     from xavatar.eval.evaluate import evaluate
-    from xavatar.eval.report import claims, hardware, write_report
-    from xavatar.methods import METHODS
+    from xavatar.eval.report import RGBD_CLAIMS, SCAN_CLAIMS, claims, hardware, write_report
 
     settings = settings or DEMO_PRESETS["default"]
+    if settings.rgbd and not settings.synth.rgbd:
+        raise XAvatarError("the RGB-D demo needs a subject with RGB-D renders (synth.rgbd)")
     out = Path(out)
     _prepare(out, force)
     (out / MARKER).write_text(json.dumps({"settings": asdict(settings)}, indent=1))
     t_start = time.perf_counter()
-    stages = 5 + len(METHODS)  # synth, one fit per method, animate, evaluate, render, report
+    entries = demo_methods(settings)
+    stages = 5 + len(entries)  # synth, one fit per method, animate, evaluate, render, report
     stage = iter(range(1, stages + 1))
 
     def announce(text: str) -> None:
@@ -167,17 +203,20 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     test_takes = subject.all_takes("test")
     n_test = sum(len(t.frames) for t in test_takes)
 
-    names = {key: m.display_name for key, m in METHODS.items()}
+    names = {key: name for key, name, _, _ in entries}
     timings: dict[str, dict] = {name: {} for name in names.values()}
     runs = out / "runs"
-    for key, method in METHODS.items():
-        announce(f"fitting {method.display_name} ({method.description})")
-        s = method.fit(subject_dir, runs / key, method_config(method, settings))
-        t = timings[method.display_name]
+    for key, name, method, mode in entries:
+        announce(f"fitting {name} ({'RGB-D: ' if mode == 'rgbd' else ''}{method.description})")
+        options = {"mode": mode} if mode != "scan" else {}
+        s = method.fit(subject_dir, runs / key, method_config(method, settings, mode), **options)
+        t = timings[name]
         t["train_seconds"] = s["seconds"]
         if "steps" in s:  # trained in steps (the neural methods)
             t.update(train_steps=s["steps"], train_s_per_it=s["s_per_it"],
                      val_accuracy=s["val_accuracy"])  # fmt: skip
+            if s.get("val_surface_mm") is not None:
+                t["val_surface_mm"] = s["val_surface_mm"]
 
     announce(f"animating the {n_test} unseen test frames with every method")
     preds = out / "pred"
@@ -220,8 +259,12 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
         renders.append(rel)
 
     announce("writing the report")
+    title = ("xavatar demo --rgbd: X-Avatar vs PINA from one RGB-D view per frame"
+             if settings.rgbd else "xavatar demo: X-Avatar vs SNARF vs SMPLX+D on a synthetic "
+             "subject")  # fmt: skip
     results = {
-        "title": "xavatar demo: X-Avatar vs SNARF vs SMPLX+D on a synthetic subject",
+        "title": title,
+        "comparison": "rgbd" if settings.rgbd else "scan",
         "subject": str(subject_dir),
         "frames": n_test,
         "settings": _settings_text(settings, synth),
@@ -233,7 +276,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
         "total_seconds": time.perf_counter() - t_start,
     }
     md, page = write_report(out, results)
-    results["claims"] = claims(means)
+    results["claims"] = claims(means, RGBD_CLAIMS if settings.rgbd else SCAN_CLAIMS)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     log.info("demo done in %.0f s: %s and %s", results["total_seconds"], md, page)
     return results
@@ -243,13 +286,17 @@ def _settings_text(settings: DemoSettings, synth: dict) -> str:
     c = settings.synth
     frames = f"{c.train_takes}×{c.frames} train / {c.test_takes}×{c.test_frames} test frames"
     extra = f", overrides {settings.overrides}" if settings.overrides else ""
+    if settings.rgbd:
+        w, h = round(800 * c.image_scale), round(1200 * c.image_scale)
+        frames += f", one {w}×{h} RGB-D view per frame (training input); full scans for the metrics"
+    neural = "X-Avatar and PINA (RGB-D mode)" if settings.rgbd else "X-Avatar and SNARF"
     return (
-        f"{frames}; preset {settings.preset}, {settings.steps} steps for X-Avatar and SNARF"
+        f"{frames}; preset {settings.preset}, {settings.steps} steps for {neural}"
         f"{extra}; marching cubes {settings.resolution}³; {settings.samples} samples per mesh; "
         f"subject synthesised in {synth['seconds']:.1f} s"
     )
 
 
-def demo_settings(quick: bool) -> DemoSettings:
-    p = DEMO_PRESETS["quick" if quick else "default"]
+def demo_settings(quick: bool, rgbd: bool = False) -> DemoSettings:
+    p = (RGBD_DEMO_PRESETS if rgbd else DEMO_PRESETS)["quick" if quick else "default"]
     return replace(p, synth=replace(p.synth), overrides=dict(p.overrides))

@@ -17,6 +17,7 @@ from xavatar.data.xhumans import (
     read_depth,
     read_params_pkl,
     read_scan_pkl,
+    rgbd_point_cloud,
     write_atlas_pkl,
     write_depth,
     write_params_pkl,
@@ -252,3 +253,72 @@ def test_absurd_registration_values_name_the_file(subject_copy, anny_body):
     p.write_bytes(pickle.dumps(data))
     with pytest.raises(DataError, match=r"mesh-f00003_anny\.pkl: anny expression has 100"):
         read_take_params(take, anny_body)
+
+
+def test_uint16_millimetre_depth_is_read_as_metres(subject_copy, tmp_path, monkeypatch):
+    import tifffile
+    from scipy.spatial import cKDTree
+
+    mm = np.array([[0, 1, 999], [1000, 2500, 65535]], np.uint16)
+    tifffile.imwrite(tmp_path / "mm.tiff", mm)
+    depth = read_depth(tmp_path / "mm.tiff")
+    assert depth.dtype == np.float32
+    assert np.allclose(depth, [[0, 0.001, 0.999], [1.0, 2.5, 65.535]], rtol=1e-7, atol=0)
+    tifffile.imwrite(tmp_path / "u8.tiff", np.ones((2, 2), np.uint8))
+    with pytest.raises(DataError, match="float metres or uint16 millimetres, got dtype uint8"):
+        read_depth(tmp_path / "u8.tiff")
+    # a frame stored as a depth camera would (uint16 mm) gives the same cloud within 1 mm
+    monkeypatch.setenv("XAVATAR_CACHE_DIR", str(tmp_path / "cache"))
+    take = Subject.open(subject_copy).takes["train"][0]
+    metres, *_ = rgbd_point_cloud(take, 2)
+    path = take.depth_image(2)
+    original = read_depth(path)
+    tifffile.imwrite(path, np.round(original * 1000).astype(np.uint16))
+    assert np.abs(read_depth(path) - original).max() <= 0.5e-3 + 1e-6
+    millimetres, *_ = rgbd_point_cloud(take, 2)
+    # the 5 cm depth-jump test may keep or drop a pixel more at an occlusion boundary
+    assert len(millimetres) == pytest.approx(len(metres), rel=0.01)
+    assert np.percentile(cKDTree(metres).query(millimetres)[0], 99) < 1e-3
+
+
+def _cameras_for(take, count):
+    """Rewrite the take's cameras.npz with ``count`` extrinsics (its own, cut or repeated)."""
+    k, ext = read_cameras(take.cameras_file)
+    np.savez(take.cameras_file, intrinsic=k, extrinsic=np.resize(ext, (count, 4, 4)))
+
+
+def _fill_depth(take, value):
+    path = take.depth_image(2)
+    write_depth(path, np.full(read_depth(path).shape, value, np.float32))
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (
+            lambda t: t.depth_image(2).unlink(),
+            r"missing file \S*train/Take1/render/depth/depth_000002\.tiff \(the depth image of "
+            r"frame 2 of train/Take1\)",
+        ),
+        (
+            lambda t: t.color_image(2).unlink(),
+            r"missing file \S*render/image/color_000002\.png \(the colour image of frame 2",
+        ),
+        (lambda t: t.cameras_file.unlink(), r"missing file \S*render/cameras\.npz \(the cameras"),
+        (lambda t: _cameras_for(t, 3), r"cameras\.npz: 3 extrinsics but train/Take1 has 4 frames"),
+        (lambda t: _cameras_for(t, 6), r"cameras\.npz: 6 extrinsics but train/Take1 has 4 frames"),
+    ]
+    + [
+        (
+            lambda t, v=value: _fill_depth(t, v),
+            r"depth_000002\.tiff: all depth values are invalid \(0, NaN, inf or > 10 m\)",
+        )
+        for value in (0.0, np.nan, np.inf, 1500.0)  # 1500: millimetres stored as float
+    ],
+)
+def test_rgbd_input_errors_name_the_file(subject_copy, tmp_path, monkeypatch, breakage, message):
+    monkeypatch.setenv("XAVATAR_CACHE_DIR", str(tmp_path / "cache"))
+    take = Subject.open(subject_copy).takes["train"][0]
+    breakage(take)
+    with pytest.raises(DataError, match=message):
+        rgbd_point_cloud(take, 2)

@@ -319,3 +319,92 @@ def test_skirt_is_deterministic_and_renders(skirt_subjects, tmp_path, monkeypatc
     assert len(points) > 500 and np.percentile(dist, 95) <= 2e-3
     c = colors.astype(int)
     assert ((c[:, 0] > 2 * c[:, 1]) & (c[:, 0] > 40)).sum() > 100  # the skirt is in view
+
+
+def _all_takes(subject):
+    s = Subject.open(subject)
+    return s.takes["train"] + s.takes["test"]
+
+
+def _orbit_center(take):
+    """The point the RGB-D cameras orbit: the centre of the take's first registered body."""
+    ply = trimesh.load(take.registration_ply(take.frames[0]), process=False)
+    return np.asarray(ply.vertices).mean(0)
+
+
+def test_rgbd_cameras_go_once_around_the_person(tiny_subject):
+    from xavatar.data.xhumans import read_cameras
+    from xavatar.render import Camera
+
+    for take in _all_takes(tiny_subject):
+        k, ext = read_cameras(take.cameras_file)
+        n = len(take.frames)
+        offset = np.stack([Camera(k, e, 1, 1).center for e in ext]) - _orbit_center(take)
+        angles = np.degrees(np.arctan2(offset[:, 0], offset[:, 2])) % 360
+        assert angles[0] == pytest.approx(90, abs=1e-3)  # frame 1: camera 25 of 100, as before
+        assert np.all(np.diff(np.unwrap(np.radians(angles))) > 0)  # one direction
+        gaps = np.diff(np.sort(angles), append=np.sort(angles)[0] + 360)
+        # n views evenly round the circle (camera indices are rounded to the 3.6° grid)
+        assert gaps.max() <= 360 / n + 3.61 and gaps.min() >= 360 / n - 3.61
+        assert np.linalg.norm(offset[:, [0, 2]], axis=1) == pytest.approx(np.full(n, 6.0), abs=1e-4)
+
+
+def _smoothstep_hole(theta_deg):
+    t = np.clip((theta_deg - 60) / 20, 0, 1)
+    return t * t * (3 - 2 * t)
+
+
+def test_depth_noise_follows_the_documented_rule(tiny_subject, tmp_path):
+    """--depth-noise-mm 3 on the same subject: only the depth TIFFs change; the depth error has
+    std 3 mm · (z / z_ref)², and pixels seen edge-on become holes by the smoothstep rule."""
+    from xavatar.data.xhumans import read_cameras, read_depth
+    from xavatar.render import Camera, render_mesh
+
+    meta = json.loads((tiny_subject / "synth.json").read_text())["config"]
+    cfg = SynthConfig(**{**meta, "phenotype": tuple(meta["phenotype"]), "depth_noise_mm": 3.0})
+    noisy = tmp_path / "noisy"
+    synthesize_subject(noisy, cfg)
+    for f in sorted(p for p in tiny_subject.rglob("*") if p.is_file()):
+        rel = f.relative_to(tiny_subject)
+        if rel.parent.name != "depth" and rel.name != "synth.json":
+            assert f.read_bytes() == (noisy / rel).read_bytes(), rel  # scans, colour, masks...
+    ratio, err, expected, lost, holes = [], [], [], 0, 0.0
+    for take in _all_takes(tiny_subject):
+        k, ext = read_cameras(take.cameras_file)
+        center = _orbit_center(take)
+        for i, f in enumerate(take.frames):
+            clean = read_depth(take.depth_image(f))
+            dirty = read_depth(noisy / take.depth_image(f).relative_to(tiny_subject))
+            z_ref = ext[i, 2, :3] @ center + ext[i, 2, 3]
+            both = (clean > 0) & (dirty > 0)
+            sigma = 3e-3 * (clean[both] / z_ref) ** 2
+            err.append(dirty[both] - clean[both])
+            expected.append(sigma)
+            ratio.append((dirty[both] - clean[both]) / sigma)
+            scan = read_scan_pkl(take.mesh_file(f))
+            scan_mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+            cam = Camera(k, ext[i], clean.shape[1], clean.shape[0])
+            r = render_mesh(scan_mesh, cam)
+            assert np.array_equal(r.depth, clean)  # the very render synth wrote
+            rays = cam.pixel_rays()[1].reshape(r.normal.shape)
+            cos = np.abs(np.einsum("hwi,hwi->hw", r.normal, rays))
+            theta = np.degrees(np.arccos(np.clip(cos, 0, 1)))
+            hole = (clean > 0) & (dirty == 0)
+            assert theta[hole].min() > 60  # no holes on surfaces facing the camera
+            assert hole[(clean > 0) & (theta >= 80)].all()  # edge-on: always a hole
+            lost += hole.sum()
+            holes += _smoothstep_hole(theta[clean > 0]).sum()
+    err, expected, ratio = np.concatenate(err), np.concatenate(expected), np.concatenate(ratio)
+    predicted = np.sqrt(np.mean(expected**2))
+    print(f"depth noise std {err.std() * 1e3:.3f} mm (rule: {predicted * 1e3:.3f} mm), "
+          f"{lost} holes (rule: {holes:.0f})")  # fmt: skip
+    assert err.std() == pytest.approx(predicted, rel=0.2)
+    assert ratio.std() == pytest.approx(1.0, rel=0.05) and abs(ratio.mean()) < 0.05
+    assert lost > 100 and lost == pytest.approx(holes, rel=0.25)
+
+
+def test_depth_noise_needs_rgbd(tmp_path):
+    with pytest.raises(XAvatarError, match="--depth-noise-mm .* needs --rgbd"):
+        synthesize_subject(tmp_path / "d", SynthConfig(depth_noise_mm=3))
+    with pytest.raises(XAvatarError, match="--depth-noise-mm must be ≥ 0"):
+        synthesize_subject(tmp_path / "e", SynthConfig(rgbd=True, depth_noise_mm=-1))

@@ -12,11 +12,20 @@ from xavatar.errors import XAvatarError
 from xavatar.methods import METHODS, get_method, set_fields
 
 GOLDEN = Path(__file__).parent / "golden"
-PRESETS = [(m, p) for m, method in METHODS.items() for p in method.presets]
+#: (method, preset name) pairs; a neural method's RGB-D presets are named "<preset>-rgbd".
+PRESETS = [(m, p) for m, method in METHODS.items() for p in method.presets] + [
+    (m, f"{p}-rgbd") for m, method in METHODS.items() for p in getattr(method, "rgbd_presets", {})
+]
+
+
+def _config(method: str, preset: str):
+    if preset.endswith("-rgbd"):
+        return get_method(method).config(preset.removesuffix("-rgbd"), "rgbd")
+    return get_method(method).config(preset)
 
 
 def _resolved(method: str, preset: str) -> dict:
-    return json.loads(json.dumps(asdict(get_method(method).config(preset))))
+    return json.loads(json.dumps(asdict(_config(method, preset))))
 
 
 @pytest.mark.parametrize(("method", "preset"), PRESETS)
@@ -27,16 +36,30 @@ def test_preset_matches_its_golden_file(method, preset):
     assert _resolved(method, preset) == golden
     # the dict round-trips into the same config (what a run folder's config.json rebuilds)
     m = get_method(method)
-    assert asdict(m.config_from_dict(golden)) == asdict(m.config(preset))
+    assert asdict(m.config_from_dict(golden)) == asdict(_config(method, preset))
 
 
 def test_every_golden_file_is_a_preset():
     assert {p.stem for p in GOLDEN.glob("*.json")} == {f"{m}-{p}" for m, p in PRESETS}
 
 
-def test_snarf_is_x_avatar_with_its_four_differences():
-    """SNARF is a configuration of the one neural trainer, not a code path."""
+def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
+    """seed §2.6: an SDF, no bone occupancy, normal weight 0.1, eikonal 0.5; the paper preset
+    at Adam 1e-4 and 12,000 points of one frame, free-space carving only in quick."""
     for preset in ("quick", "paper"):
+        scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
+        assert rgbd["model"] == {**scan["model"], "geometry": "sdf"}
+        t = rgbd["train"]
+        assert (t["lambda_bone"], t["lambda_normal"], t["lambda_eikonal"]) == (0, 0.1, 0.5)
+    paper = _resolved("xavatar", "paper-rgbd")["train"]
+    assert (paper["lr"], paper["points_per_frame"], paper["frames_per_batch"]) == (1e-4, 12000, 1)
+    assert paper["free_points"] == 0 and _resolved("xavatar", "quick-rgbd")["train"]["free_points"]
+
+
+def test_snarf_is_x_avatar_with_its_four_differences():
+    """SNARF is a configuration of the one neural trainer, not a code path (in RGB-D mode
+    too, where it is PINA)."""
+    for preset in ("quick", "paper", "quick-rgbd", "paper-rgbd"):
         x, s = _resolved("xavatar", preset), _resolved("snarf", preset)
         diff = {f"{k}.{f}" for k in ("model", "train") for f in x[k] if x[k][f] != s[k][f]}
         assert diff == {"model.condition", "train.part_aware", "train.rig",

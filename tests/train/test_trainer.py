@@ -138,8 +138,8 @@ def test_bad_arguments_are_one_line_errors(tiny_subject, tmp_path, capsys):
             "no CUDA GPU",
         ),
         (
-            ["--data", str(tiny_subject), "--out", str(tmp_path / "r4"), "--mode", "rgbd"],
-            "not implemented",
+            ["--data", str(tiny_subject), "--out", str(tmp_path / "r4"), "--mode", "depth"],
+            "unknown --mode",
         ),
         (
             ["--data", str(tiny_subject), "--out", str(tmp_path / "r5"), "--resume"],

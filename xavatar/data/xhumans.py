@@ -206,17 +206,29 @@ def read_cameras(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_depth(path: str | Path) -> np.ndarray:
+    """A depth TIFF → (H, W) float32 camera-z in metres.
+
+    Float images are metres (our synth, X-Humans); uint16 images are millimetres (the usual
+    format of RGB-D cameras: Kinect, RealSense) and are divided by 1000.  0, NaN, inf and values
+    over 10 m mark invalid pixels (kept as they are; :func:`rgbd_point_cloud` drops them).
+    """
     import tifffile
 
     try:
-        d = np.asarray(tifffile.imread(path), np.float32)
+        raw = np.asarray(tifffile.imread(path))
     except FileNotFoundError:
         raise DataError(f"missing file {path}") from None
     except Exception as exc:
         raise DataError(f"{path} is not a readable depth TIFF ({exc})") from exc
-    if d.ndim != 2:
-        raise DataError(f"{path}: depth must be a single-channel image, got shape {d.shape}")
-    return d
+    if raw.ndim != 2:
+        raise DataError(f"{path}: depth must be a single-channel image, got shape {raw.shape}")
+    if raw.dtype == np.uint16:
+        return raw.astype(np.float32) / 1000
+    if raw.dtype.kind != "f":
+        raise DataError(
+            f"{path}: depth must be float metres or uint16 millimetres, got dtype {raw.dtype}"
+        )
+    return raw.astype(np.float32)
 
 
 def write_depth(path: str | Path, depth: np.ndarray) -> None:
@@ -440,6 +452,9 @@ def _check_atlases(root: Path, takes: list[Take]) -> None:
 #: Bump when a cache file would hold something else for the same sources (colour baking,
 #: back-projection, PLY layout): entries of the old format are then never looked up again.
 CACHE_FORMAT_VERSION = 1
+#: Part of the RGB-D point-cloud cache key: change it when the back-projection changes (the
+#: clouds cached before kNN normals then get rebuilt, the scan caches stay).
+_POINT_CLOUD_METHOD = "normals knn30"
 #: Set to 1 to write the caches into the dataset (``meshes_ply/``, ``pcl/``) as before.
 CACHE_IN_DATASET_ENV = "XAVATAR_CACHE_IN_DATASET"
 
@@ -556,39 +571,73 @@ def point_cloud_cache(take: Take, frame: int) -> Path:
     if cache_in_dataset():
         return take.point_cloud_ply(frame)
     view = take.frames.index(frame)
-    key = _content_key("rgbd-pcl", _point_cloud_sources(take, frame), f"view {view}")
+    extra = f"view {view} {_POINT_CLOUD_METHOD}"
+    key = _content_key("rgbd-pcl", _point_cloud_sources(take, frame), extra)
     return cache_dir() / "rgbd_pcl" / f"{key}.ply"
 
 
 def rgbd_point_cloud(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Back-projected point cloud of ``frame``'s RGB-D render: points (N, 3), colours (N, 3)
-    uint8, normals (N, 3) facing the camera.
+    uint8, normals (N, 3) from the local neighbourhood, facing the camera
+    (:func:`xavatar.render.backproject.backproject`).
 
     Reads an in-dataset ``pcl/pcl-fXXXXX.ply`` newer than its sources, otherwise the cache of
-    :func:`point_cloud_cache`, and builds that cache when missing or unreadable.
+    :func:`point_cloud_cache`, and builds that cache when missing or unreadable.  Missing
+    files, a cameras.npz without exactly one extrinsic per frame of the take and a depth image
+    without any valid pixel are a :class:`DataError`.
     """
     from xavatar.render.backproject import backproject
-    from xavatar.render.camera import Camera
 
     sources = _point_cloud_sources(take, frame)
     shipped = take.point_cloud_ply(frame)
     if _is_fresh(shipped, sources) and (cloud := _read_point_ply(shipped)) is not None:
         return cloud
+    _check_rgbd_sources(take, frame)  # before the cache: stale views must not be reused
     cache = point_cloud_cache(take, frame)
     if cache != shipped and cache.is_file() and (cloud := _read_point_ply(cache)) is not None:
         return cloud
-    k, ext = read_cameras(take.cameras_file)
-    index = take.frames.index(frame)
-    if index >= len(ext):
-        raise DataError(f"{take.cameras_file}: {len(ext)} extrinsics for {len(take.frames)} frames")
-    depth = read_depth(take.depth_image(frame))
+    depth, cam = rgbd_view(take, frame)
     color = read_color(take.color_image(frame))
     if color.shape[:2] != depth.shape:
         raise DataError(f"{take.color_image(frame)}: image {color.shape[:2]} ≠ depth {depth.shape}")
-    cam = Camera(k, ext[index], depth.shape[1], depth.shape[0])
     points, colors, normals = backproject(depth, cam, color)
     _write_cache(cache, _point_ply_bytes(points, colors, normals))
     return points, colors, normals
+
+
+def _check_rgbd_sources(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """The cameras (intrinsic (3, 3), extrinsics (T, 4, 4)) of a take whose ``frame`` has all
+    its RGB-D files and whose cameras.npz holds one extrinsic per frame (else DataError)."""
+    where = f"frame {frame} of {take.split}/{take.name}"
+    for path, what in zip(_point_cloud_sources(take, frame),
+                          ("cameras", "depth image", "colour image"), strict=True):  # fmt: skip
+        if not path.is_file():
+            raise DataError(f"missing file {path} (the {what} of {where})")
+    k, ext = read_cameras(take.cameras_file)
+    if len(ext) != len(take.frames):
+        raise DataError(
+            f"{take.cameras_file}: {len(ext)} extrinsics but {take.split}/{take.name} has "
+            f"{len(take.frames)} frames (one camera per frame, in frame order)"
+        )
+    return k, ext
+
+
+def rgbd_view(take: Take, frame: int):
+    """``frame``'s depth image (H, W) float32 metres and its :class:`~xavatar.render.camera.Camera`;
+    a DataError for missing files, a camera count that does not match the take's frames, or a
+    depth image without any valid pixel."""
+    from xavatar.render.backproject import MAX_DEPTH
+    from xavatar.render.camera import Camera
+
+    k, ext = _check_rgbd_sources(take, frame)
+    depth = read_depth(take.depth_image(frame))
+    if not (np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH)).any():
+        raise DataError(
+            f"{take.depth_image(frame)}: all depth values are invalid (0, NaN, inf or "
+            f"> {MAX_DEPTH:g} m); depth must be float metres or uint16 millimetres"
+        )
+    index = take.frames.index(frame)
+    return depth, Camera(k, ext[index], depth.shape[1], depth.shape[0])
 
 
 def _read_point_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

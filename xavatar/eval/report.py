@@ -109,13 +109,29 @@ def _html_table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def claims(means: dict[str, dict[str, float]]) -> list[dict]:
-    """The paper's two headline orderings, checked on this run's numbers."""
+#: The paper's headline orderings of the scan comparison (seed Tab. 7): (baseline, metric, text).
+SCAN_CLAIMS = (
+    ("SNARF", "hands/cd", "X-Avatar beats SNARF on Hands CD"),
+    ("SMPLX+D", "all/cd", "X-Avatar beats SMPLX+D on All CD"),
+)
+#: ... and of the RGB-D comparison (seed Tab. 9: 4.48 / 4.85 vs PINA's 4.78 / 7.37 mm).
+RGBD_CLAIMS = (
+    ("PINA", "all/cd", "X-Avatar beats PINA on All CD"),
+    ("PINA", "hands/cd", "X-Avatar beats PINA on Hands CD"),
+)
+#: Heading of the metric table per comparison.
+TABLE_TITLES = {
+    "scan": "Animation on unseen test poses (layout of X-Avatar Tab. 7)",
+    "rgbd": "Learned from one RGB-D view per frame, animated on unseen test poses, measured "
+    "on the full test scans (layout of X-Avatar Tab. 9)",
+}
+
+
+def claims(means: dict[str, dict[str, float]], comparisons=SCAN_CLAIMS) -> list[dict]:
+    """The paper's headline orderings (``comparisons``: (baseline, metric, text) triples),
+    checked on this run's numbers."""
     out = []
-    for other, key, text in (
-        ("SNARF", "hands/cd", "X-Avatar beats SNARF on Hands CD"),
-        ("SMPLX+D", "all/cd", "X-Avatar beats SMPLX+D on All CD"),
-    ):
+    for other, key, text in comparisons:
         if "X-Avatar" in means and other in means:
             a, b = means["X-Avatar"][key], means[other][key]
             out.append({"claim": text, "x_avatar": a, "baseline": b, "holds": bool(a < b)})
@@ -128,7 +144,8 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
     ``results``: {"title", "subject", "settings", "means": {method: means},
     "timings": {method: {"train_s_per_it", "train_seconds", "animate_s_per_frame", ...}},
     "renders": [relative png paths], "render_columns": [...], "hardware", "total_seconds",
-    "frames"}.
+    "frames"}; optional "comparison": "scan" (default, Tab. 7) or "rgbd" (Tab. 9), which
+    picks the table heading and the orderings checked.
     """
     out = Path(out)
     means = results["means"]
@@ -164,7 +181,9 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         f"{hw['cpu']}, {hw['cpu_cores']} cores ({hw['torch_threads']} torch threads), "
         f"GPU: {hw['gpu'] or 'none'}; torch {hw['torch']}, Python {hw['python']}"
     )
-    checks = claims(means)
+    rgbd = results.get("comparison") == "rgbd"
+    checks = claims(means, RGBD_CLAIMS if rgbd else SCAN_CLAIMS)
+    table_title = TABLE_TITLES["rgbd" if rgbd else "scan"]
     columns = " | ".join(results.get("render_columns", []))
 
     md = [
@@ -175,7 +194,7 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         "",
         f"Settings: {results['settings']}",
         "",
-        "## Animation on unseen test poses (layout of X-Avatar Tab. 7)",
+        f"## {table_title}",
         "",
         _md_table(header, rows),
         "",
@@ -229,7 +248,7 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         f"<p>Subject: <code>{html.escape(str(results['subject']))}</code> — "
         f"{results['frames']} unseen test frames.</p>"
         f"<p>Settings: {html.escape(str(results['settings']))}</p>"
-        f"<h2>Animation on unseen test poses (layout of X-Avatar Tab. 7)</h2>"
+        f"<h2>{html.escape(table_title)}</h2>"
         f"{_html_table(header, rows)}"
         f"<p>IoU is volumetric. The official evaluator's bounding-box IoU:</p>"
         f"{_html_table(bheader, brows)}"

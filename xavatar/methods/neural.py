@@ -2,7 +2,9 @@
 
 X-Avatar (:mod:`xavatar.methods.xavatar`) and SNARF (:mod:`xavatar.methods.snarf`) are both a
 :class:`NeuralMethod`; they differ only in their presets (init set, part-aware sampling,
-condition, rig, losses).
+condition, rig, losses).  Each has scan presets (an occupancy field) and RGB-D presets of the
+same names (an SDF; seed §2.6): ``--mode`` picks the set, ``--preset`` the member.  SNARF in
+RGB-D mode is the PINA baseline of seed Tab. 9.
 """
 
 from collections.abc import Callable
@@ -37,7 +39,9 @@ class NeuralFitArgs:
     """quick (2-core CPU, minutes) or paper (the published sizes, GPU); sets the defaults of
     every --model.* and --train.* option below."""
     mode: Literal["scan", "rgbd"] = "scan"
-    """scan (occupancy from textured scans); rgbd is a later issue."""
+    """scan (an occupancy field from textured scans) or rgbd (an SDF from the colour + depth
+    renders in render/, one view per frame; seed §2.6); picks the preset set, so the defaults
+    below are those of --mode's --preset."""
     body: Literal["anny", "smplx"] | None = None
     """Body model; default: the one the subject is registered with."""
     body_model_dir: Path | None = None
@@ -90,15 +94,19 @@ class NeuralMethod:
         display_name: str,
         description: str,
         presets: dict[str, MethodPreset],
+        rgbd_presets: dict[str, MethodPreset],
         default_preset: str = "quick",
+        rgbd_display_name: str | None = None,
     ) -> None:
+        """``presets`` / ``rgbd_presets``: the scan and RGB-D configurations, same names;
+        ``rgbd_display_name``: how reports name the method in RGB-D mode (default: the same)."""
         self.name, self.display_name, self.description = name, display_name, description
-        self.presets, self.default_preset = presets, default_preset
+        self.presets, self.rgbd_presets, self.default_preset = presets, rgbd_presets, default_preset
+        self.rgbd_display_name = rgbd_display_name or display_name
 
-    def config(self, preset: str | None = None) -> NeuralConfig:
-        return copy_config(
-            pick_preset(self.name, self.presets, preset or self.default_preset).config
-        )
+    def config(self, preset: str | None = None, mode: str = "scan") -> NeuralConfig:
+        presets = self.rgbd_presets if mode == "rgbd" else self.presets
+        return copy_config(pick_preset(self.name, presets, preset or self.default_preset).config)
 
     def config_from_dict(self, d: dict) -> NeuralConfig:
         return NeuralConfig.from_dict(d)
@@ -106,12 +114,16 @@ class NeuralMethod:
     def fit(self, data, out, config: NeuralConfig | None, **options) -> dict:
         return fit_neural(data, out, config, self.name, **options)
 
-    def default_args(self, preset: str | None = None) -> NeuralFitArgs:
+    def default_args(self, preset: str | None = None, mode: str = "scan") -> NeuralFitArgs:
         preset = preset or self.default_preset
-        return NeuralFitArgs(data=None, out=tyro.MISSING, config=self.config(preset), preset=preset)
+        return NeuralFitArgs(data=None, out=tyro.MISSING, config=self.config(preset, mode),
+                             preset=preset, mode=mode)  # fmt: skip
 
     def describe(self, s: dict) -> str:
-        acc = f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a"
+        if s.get("val_surface_mm") is not None:
+            acc = f"{s['val_surface_mm']:.2f} mm mean |SDF| of the test depth points"
+        else:
+            acc = f"{s['val_accuracy']:.4f}" if s["val_accuracy"] is not None else "n/a"
         poses = s.get("pose_offsets")
         refined = (
             f", refined poses (joint offsets mean {poses['mean_deg']:.2f}°, max "

@@ -3,6 +3,10 @@ with all-bone initialisation (no part-aware sampling or init sets), the fields c
 body pose only, and no face or hand skinning supervision (body-only rig: no surface skinning
 loss, no finger/jaw/eye joint targets; its skinning starts with rigid hands and face and must
 learn fingers and jaw from occupancy alone).  Sizes are X-Avatar's, preset for preset.
+
+In RGB-D mode the same configuration is the **PINA** baseline of seed Tab. 9 (an SDF from one
+depth view per frame, body-only condition, all-bone inits, no part-aware sampling):
+``xavatar baseline pina`` = ``xavatar baseline snarf --mode rgbd``.
 """
 
 from dataclasses import replace
@@ -29,4 +33,11 @@ METHOD = NeuralMethod(
         name: MethodPreset(f"SNARF at X-Avatar's {name} sizes", snarf_config(p.config))
         for name, p in xavatar.METHOD.presets.items()
     },
+    {
+        name: MethodPreset(
+            f"PINA (SNARF in RGB-D mode) at X-Avatar's {name} RGB-D sizes", snarf_config(p.config)
+        )  # fmt: skip
+        for name, p in xavatar.METHOD.rgbd_presets.items()
+    },
+    rgbd_display_name="PINA",
 )

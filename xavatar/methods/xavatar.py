@@ -3,10 +3,12 @@ expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
 for a 2-core CPU (smaller fields, a voxel skinning field, a body-SDF geometry prior, fewer
-points and steps).
+points and steps).  Each has an RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
-from xavatar.methods.base import MethodPreset
+from dataclasses import replace
+
+from xavatar.methods.base import MethodPreset, copy_config
 from xavatar.methods.neural import NeuralMethod
 from xavatar.model.config import ModelConfig
 from xavatar.train.config import NeuralConfig, TrainConfig
@@ -49,6 +51,30 @@ QUICK = NeuralConfig(
     ),
 )
 
+
+def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per_batch: int,
+                eikonal_points: int, free_points: int = 0) -> NeuralConfig:  # fmt: skip
+    """The RGB-D version of a scan config (seed §2.6, reference §4.5/4.7): an SDF instead of
+    occupancy, min-pooling, L1 on the observed points' SDF + eikonal (λ 0.5), normal loss
+    λ 0.1, no bone occupancy loss; on-surface samples only."""
+    cfg = copy_config(base)
+    cfg.model = replace(cfg.model, geometry="sdf")
+    cfg.train = replace(
+        cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
+        points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
+        eikonal_points=eikonal_points, free_points=free_points,
+    )  # fmt: skip
+    return cfg
+
+
+#: paper: X-Avatar's RGB-D settings (Adam 1e-4, 12,000 points of one frame per step, 6000
+#: eikonal samples); quick: the quick preset's sizes and rate, plus free-space carving (our
+#: addition, see TrainConfig.free_points).
+RGBD_PAPER = rgbd_config(PAPER, lr=1e-4, points_per_frame=12_000, frames_per_batch=1,
+                         eikonal_points=6000)  # fmt: skip
+RGBD_QUICK = rgbd_config(QUICK, lr=QUICK.train.lr, points_per_frame=1000, frames_per_batch=2,
+                         eikonal_points=1000, free_points=500)  # fmt: skip
+
 METHOD = NeuralMethod(
     "xavatar",
     "X-Avatar",
@@ -58,5 +84,9 @@ METHOD = NeuralMethod(
             "the method sized for a 2-core CPU: small fields, voxel skinning, few points", QUICK
         ),
         "paper": MethodPreset("the published X-Avatar sizes (GPU)", PAPER),
+    },
+    {
+        "quick": MethodPreset("RGB-D (SDF) at the quick sizes, for a 2-core CPU", RGBD_QUICK),
+        "paper": MethodPreset("X-Avatar's published RGB-D settings (GPU)", RGBD_PAPER),
     },
 )

@@ -2,6 +2,12 @@
 
 All geometry is in the xavatar world frame; canonical space is the body model's star pose.
 Shapes: B frames, N points, I init bones, C condition size.
+
+Both geometries (``ModelConfig.geometry``) are read through one inside-positive *score*: the
+occupancy logit, or for an SDF avatar ``score = −SDF_SCALE · sdf`` (sdf in metres, negative
+inside).  So max-pooling the score over correspondence candidates is the SDF's min-pooling
+(seed §2.6), the surface is the score's zero level set in both, and pooling, mesh extraction,
+normals and held-out checks are shared; the SDF losses read :meth:`XAvatar.canonical_sdf`.
 """
 
 import torch
@@ -12,11 +18,15 @@ from xavatar.body.parts import GROUP_OF_PART, PartLabel
 from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP
-from xavatar.model.prior import BodySDFPrior
+from xavatar.model.prior import PRIOR_SLOPE, BodySDFPrior
 from xavatar.model.skinning import MLPSkinningField, VoxelSkinningField
 
-#: Occupancy logit given to candidates that did not converge (X-Avatar: −100).
+#: Occupancy logit given to candidates that did not converge (X-Avatar: −100; for an SDF
+#: avatar that is an SDF of +100 / SDF_SCALE = +0.33 m, "far outside").
 INVALID_LOGIT = -100.0
+#: Score per metre of signed distance of an SDF avatar (the body prior's slope, so that with the
+#: prior an SDF avatar's field is exactly the occupancy avatar's: body SDF plus a residual).
+SDF_SCALE = PRIOR_SLOPE
 
 
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
@@ -53,10 +63,13 @@ class XAvatar(nn.Module):
         elif cfg.condition != "pose_expression":
             raise ValueError(f"unknown condition {cfg.condition!r}")
         self.register_buffer("cond_mask", mask, persistent=False)
+        if cfg.geometry not in ("occupancy", "sdf"):
+            raise ValueError(f"unknown geometry {cfg.geometry!r}")
+        self.geometry = cfg.geometry
         self.shape_net = ImplicitMLP(
             3, 1, cfg.shape_width, cfg.shape_depth, frequencies=cfg.frequencies, cond_dim=cond_dim,
             cond_embed=cfg.cond_embed, skip=cfg.shape_skip,
-            geometric_init=None if cfg.geometry_prior == "body" else "occupancy",
+            geometric_init=None if cfg.geometry_prior == "body" else cfg.geometry,
         )  # fmt: skip
         self.prior = None
         if cfg.geometry_prior == "body":
@@ -99,8 +112,22 @@ class XAvatar(nn.Module):
         (``BodyModel.condition``; the parts this avatar is not conditioned on are ignored)."""
         cond = cond * self.cond_mask
         c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
-        logit = self.shape_net(xc, c)[..., 0]
-        return logit if self.prior is None else self.prior(logit, xc)
+        return self._score(self.shape_net(xc, c)[..., 0], xc)
+
+    def canonical_sdf(self, xc: Tensor, cond: Tensor) -> Tensor:
+        """Signed distance (m, negative inside) at canonical xc (B, …, 3) → (B, …); an SDF
+        avatar only (an occupancy logit has no metric meaning)."""
+        if self.geometry != "sdf":
+            raise ValueError("canonical_sdf needs an SDF avatar (model.geometry = 'sdf')")
+        return self.canonical_occupancy(xc, cond) / -SDF_SCALE
+
+    def _score(self, out: Tensor, xc: Tensor) -> Tensor:
+        """The geometry network's raw output (…) → the inside-positive score (…).  With the
+        body prior the network is a residual in score units for both geometries; without it
+        an SDF network outputs metres (geometric init: a sphere's SDF)."""
+        if self.prior is not None:
+            return self.prior(out, xc)
+        return out if self.geometry == "occupancy" else -SDF_SCALE * out
 
     def normals_and_color(
         self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False
@@ -112,9 +139,8 @@ class XAvatar(nn.Module):
         with torch.enable_grad():
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
             c = (cond * self.cond_mask)[:, None, :]
-            logit, embedded, feature = self.shape_net(x, c, return_features=True)
-            if self.prior is not None:
-                logit = self.prior(logit[..., 0], x)[..., None]
+            out, embedded, feature = self.shape_net(x, c, return_features=True)
+            logit = self._score(out[..., 0], x)
             grad = torch.autograd.grad(logit.sum(), x, create_graph=create_graph)[0]
             _, jac = self.deformer.jacobian(x, tfs, create_graph=create_graph)
             if not create_graph:
@@ -149,9 +175,11 @@ class XAvatar(nn.Module):
 
         xd (B, N, 3), cond (B, C), tfs (B, J, 4, 4) canonical → posed; labels (N,) part labels
         or None (every point then starts from the "full" bone set).  Each point's candidates are
-        max-pooled over its init bones (non-converged candidates count as logit −100); with
+        max-pooled over its init bones — for an SDF avatar the min-pooling of the SDF
+        (non-converged candidates count as logit −100); with
         ``differentiable`` the chosen root gets implicit-differentiation gradients.
-        Returns logits (B, N), xc (B, N, 3), converged (B, N) bool.
+        Returns logits (B, N) (the score: occupancy logit, or −SDF_SCALE · sdf), xc (B, N, 3),
+        converged (B, N) bool.
         """
         b, n, _ = xd.shape
         groups: dict[str, Tensor] = {}

@@ -7,10 +7,16 @@ from typing import Literal
 #: What the geometry and texture fields are conditioned on: body pose and expression
 #: (X-Avatar), or body pose only (SNARF, whose SMPL has no face).
 Condition = Literal["pose_expression", "pose"]
+#: What the geometry field is: an occupancy field (trained from scans, BCE on inside/outside)
+#: or a signed distance field (trained from RGB-D point clouds: L1 on surface points + eikonal;
+#: seed §2.6).
+Geometry = Literal["occupancy", "sdf"]
 
 
 @dataclass
 class ModelConfig:
+    geometry: Geometry = "occupancy"
+    """"occupancy" (scan mode) or "sdf" (RGB-D mode, seed §2.6)."""
     shape_width: int = 512
     """Geometry MLP width (X-Avatar: 512)."""
     shape_depth: int = 8

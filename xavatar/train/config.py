@@ -40,9 +40,10 @@ class TrainConfig:
     rgb_start: int = 3_000
     """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
     normal_points: int = 500
-    """Face surface points per frame with a normal loss."""
+    """Face surface points per frame with a normal loss (RGB-D mode: point-cloud points of
+    any part)."""
     color_points: int = 1000
-    """Surface points per frame with an RGB loss."""
+    """Surface points per frame with an RGB loss (RGB-D mode: of the sampled cloud points)."""
     lambda_occ: float = 1.0
     """Weight of the occupancy BCE loss."""
     lambda_normal: float = 1.0
@@ -57,6 +58,26 @@ class TrainConfig:
     """Weight of the surface skinning loss (body-model weights at face and hand vertices)."""
     lambda_tv: float = 0.0
     """Weight of the voxel skinning field's total-variation term (0: off; MLP fields have none)."""
+    lambda_sdf: float = 1.0
+    """Weight of the L1 loss on the SDF at observed point-cloud points (RGB-D mode)."""
+    lambda_eikonal: float = 0.5
+    """Weight of the eikonal loss (‖∇ sdf‖ − 1)² (RGB-D mode; seed §2.6: 0.5)."""
+    eikonal_points: int = 6000
+    """Canonical samples per frame of the eikonal loss: body-labelled canonical body vertices
+    plus N(0, eikonal_sigma²) offsets (RGB-D mode; X-Avatar: 6000)."""
+    eikonal_sigma: float = 0.05
+    """Std (m) of the eikonal samples' offsets from the canonical body (X-Avatar: 0.05)."""
+    free_points: int = 0
+    """RGB-D mode: free-space samples per frame — points the depth image shows to be empty
+    (in front of the observed surface along its rays, and on background rays beside the
+    person) — whose SDF must not be negative (loss mean relu(−sdf), weight lambda_free).  Our
+    addition, not X-Avatar's (0 in the paper preset): without it nothing removes geometry that
+    wrong correspondences grow where no depth point lies (flaps off the legs and feet)."""
+    lambda_free: float = 1.0
+    """Weight of the free-space loss (with free_points > 0)."""
+    cloud_max_distance: float = 0.15
+    """RGB-D mode: point-cloud points farther than this (m) from the frame's registration are
+    background (floor, walls, other people) and dropped."""
     part_aware: bool = True
     """Part-aware sampling and initialisation (False: SNARF-style, all points use "full")."""
     rig: Rig = "full"

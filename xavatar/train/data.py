@@ -1,7 +1,10 @@
-"""Training frames from a subject folder, and part-aware point sampling (reference §4.6).
+"""Training frames from a subject folder, and part-aware point sampling (reference §4.6–4.7).
 
+Two sources: posed scans (:func:`load_frames`, occupancy supervision) and RGB-D point clouds
+(:func:`load_cloud_frames`, SDF supervision: every observed point lies on the surface).
 Every frame is moved to a translation-free frame (scan − transl, transl = 0 in the pose), as
-the official code does.  Scan vertices get the part label of their nearest registration vertex.
+the official code does.  Scan vertices and cloud points get the part label of their nearest
+registration vertex.
 """
 
 import logging
@@ -16,7 +19,7 @@ from torch import Tensor
 from xavatar.body import PartLabel
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_take_params
-from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.data.xhumans import Subject, Take, read_scan_pkl, rgbd_point_cloud, rgbd_view
 from xavatar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -43,17 +46,23 @@ class Frame:
     params: BodyParams | None = None  # the registration (1 frame, translation-free)
 
 
+def _take_poses(take: Take, body: BodyModel):
+    """A take's registration, translation-free: (transl (T, 3), params, body output, cond)."""
+    params = read_take_params(take, body)
+    transl = params.transl.clone()
+    params = replace(params, transl=torch.zeros_like(transl))
+    with torch.no_grad():
+        out = body(params)
+        cond = body.condition(params)
+    return transl, params, out, cond
+
+
 def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -> list[Frame]:
     frames = []
     faces = body.faces.numpy()
     labels = body.part_labels.numpy()
     for take in subject.all_takes(split):
-        params = read_take_params(take, body)
-        transl = params.transl.clone()
-        params = replace(params, transl=torch.zeros_like(transl))
-        with torch.no_grad():
-            out = body(params)
-            cond = body.condition(params)
+        transl, params, out, cond = _take_poses(take, body)
         for i, f in enumerate(take.frames):
             if i % every:
                 continue
@@ -88,11 +97,12 @@ class PointBatch:
     normal_count: int
 
 
-def _counts(total: int, uniform_fraction: float | None = None) -> dict[str, int]:
-    """Points per category; ``uniform_fraction`` overrides the official uniform share and the
-    surface categories keep their relative shares."""
-    shares = dict(PART_SHARES)
-    if uniform_fraction is not None:
+def _counts(total: int, uniform_fraction: float | None = None,
+            shares: dict[str, int] = PART_SHARES) -> dict[str, int]:  # fmt: skip
+    """Points per category of ``shares``; ``uniform_fraction`` overrides the official uniform
+    share (if it has one) and the surface categories keep their relative shares."""
+    shares = dict(shares)
+    if uniform_fraction is not None and "uniform" in shares:
         rest = sum(v for k, v in shares.items() if k != "uniform")
         shares["uniform"] = rest * uniform_fraction / max(1e-9, 1 - uniform_fraction)
     scale = total / sum(shares.values())
@@ -174,3 +184,151 @@ def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: boo
 def frame_bbox(frame: Frame, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     v = np.asarray(frame.scan.vertices)
     return v.min(0) - pad, v.max(0) + pad
+
+
+# ---- RGB-D point clouds (seed §2.6, reference §4.7) ----------------------------------------
+
+#: Shares of the official RGB-D per-frame split (12,000 on-surface points: 4000 body, 4000
+#: face, 2400 eyes/mouth, 800 + 800 hands snapped to the registration).
+CLOUD_SHARES = {"body": 4000, "face": 4000, "eyes_mouth": 2400, "left_hand": 800,
+                "right_hand": 800}  # fmt: skip
+_CLOUD_PARTS = {"body": PartLabel.BODY, "face": PartLabel.FACE, "eyes_mouth": PartLabel.EYES_MOUTH,
+                "left_hand": PartLabel.LEFT_HAND, "right_hand": PartLabel.RIGHT_HAND}  # fmt: skip
+#: Frames whose cloud keeps fewer foreground points than this are refused.
+MIN_CLOUD_POINTS = 100
+#: Free-space points drawn once per frame (a pool the steps sample from), and how far (m)
+#: from the registration they may lie (farther ones cannot constrain the avatar).
+FREE_POOL = 4000
+FREE_REACH = 0.3
+
+
+@dataclass
+class CloudFrame:
+    """One RGB-D training frame (translation-free): the back-projected point cloud of its
+    depth image — points (P, 3), normals (P, 3) estimated from the depth, colours (P, 3) in
+    [0, 1], part labels (P,) — with the frame's pose: cond (C,), tfs (J, 4, 4)."""
+
+    take: str
+    frame: int
+    cond: Tensor
+    tfs: Tensor
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    labels: np.ndarray
+    registration: trimesh.Trimesh
+    reg_labels: np.ndarray  # (V,)
+    nearest_vertex: np.ndarray  # (P,) each point's nearest registration vertex
+    params: BodyParams | None = None
+    free: np.ndarray | None = None  # (F, 3) points the depth shows to be empty
+
+
+def load_cloud_frames(subject: Subject, split: str, body: BodyModel, every: int = 1,
+                      max_distance: float = 0.15, free_space: bool = False,
+                      seed: int = 0) -> list[CloudFrame]:  # fmt: skip
+    """The RGB-D frames of ``split``: each frame's colour + depth + camera back-projected
+    (:func:`xavatar.data.xhumans.rgbd_point_cloud`, cached outside the dataset), background
+    points farther than ``max_distance`` (m) from the registration dropped.  With
+    ``free_space`` each frame also gets a pool of :data:`FREE_POOL` points its depth image
+    shows to be empty (:func:`xavatar.render.backproject.free_space_points`, drawn with
+    ``seed``), within :data:`FREE_REACH` of the registration."""
+    from xavatar.render.backproject import free_space_points
+
+    frames = []
+    faces = body.faces.numpy()
+    labels = body.part_labels.numpy()
+    for take in subject.all_takes(split):
+        transl, params, out, cond = _take_poses(take, body)
+        for i, f in enumerate(take.frames):
+            if i % every:
+                continue
+            points, colors, normals = rgbd_point_cloud(take, f)
+            points = points - transl[i].numpy()
+            reg_v = out.vertices[i].numpy()
+            dist, nearest = cKDTree(reg_v).query(points)
+            keep = dist <= max_distance
+            if keep.sum() < MIN_CLOUD_POINTS:
+                raise DataError(
+                    f"{take.path} frame {f}: {int(keep.sum())} of {len(points)} depth points lie "
+                    f"within {max_distance} m of the registration (is the depth in metres and "
+                    "the camera that of this frame?)"
+                )
+            free = None
+            if free_space:
+                depth, cam = rgbd_view(take, f)
+                rng = np.random.default_rng([seed, len(frames)])
+                free = free_space_points(depth, cam, FREE_POOL, rng) - transl[i].numpy()
+                near = cKDTree(reg_v).query(free, distance_upper_bound=FREE_REACH)[0]
+                free = free[np.isfinite(near)].astype(np.float32)
+            frames.append(CloudFrame(
+                take.name, f, cond[i], out.bone_transforms[i], points[keep].astype(np.float32),
+                normals[keep].astype(np.float32), (colors[keep] / 255.0).astype(np.float32),
+                labels[nearest[keep]], trimesh.Trimesh(reg_v, faces, process=False), labels,
+                nearest[keep], params[i], free,
+            ))  # fmt: skip
+    if not frames:
+        raise DataError(f"{subject.root}: no {split} frames")
+    return frames
+
+
+@dataclass
+class CloudBatch:
+    """On-surface samples of B RGB-D frames: points (B, N, 3) deformed space, their normals
+    (B, N, 3) and colours (B, N, 3), weights (B, N) in {0, 1} (0: a part that frame does not
+    show, sampled only to keep the batch rectangular), labels (N,) part labels or None."""
+
+    points: Tensor
+    normals: Tensor
+    colors: Tensor
+    weights: Tensor
+    labels: Tensor | None
+    free: Tensor | None = None  # (B, F, 3) free-space points (deformed space)
+
+
+def sample_cloud_frame(frame: CloudFrame, n: int, rng: np.random.Generator, part_aware: bool,
+                       hands_from_cloud: bool = False):  # fmt: skip
+    """Points, normals, colours, weights and labels (numpy) for one RGB-D frame.
+
+    Part-aware (X-Avatar): the official shares per part (:data:`CLOUD_SHARES`); hand points
+    are the registration vertices nearest to the observed hand points (position and normal
+    from the registration, colour from the cloud), as in X-Avatar — or with
+    ``hands_from_cloud`` the observed points themselves (pose optimisation).  A part the frame
+    does not show gets weight 0.  Otherwise (PINA/SNARF-style): ``n`` random cloud points."""
+    if not part_aware:
+        idx = rng.integers(0, len(frame.points), n)
+        return (frame.points[idx], frame.normals[idx], frame.colors[idx],
+                np.ones(n, np.float32), None)  # fmt: skip
+    counts = _counts(n, None, CLOUD_SHARES)
+    reg = frame.registration
+    chunks = []
+    for key, lab in _CLOUD_PARTS.items():
+        k = counts[key]
+        idx = np.flatnonzero(frame.labels == lab)
+        weight = np.float32(len(idx) > 0)
+        pick = rng.choice(idx if len(idx) else np.arange(len(frame.points)), k)
+        pts, nrm = frame.points[pick], frame.normals[pick]
+        if lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND) and not hands_from_cloud:
+            vi = frame.nearest_vertex[pick]
+            pts = np.asarray(reg.vertices)[vi]
+            nrm = np.asarray(reg.vertex_normals)[vi]
+        chunks.append((pts, nrm, frame.colors[pick], np.full(k, weight), np.full(k, int(lab))))
+    return tuple(np.concatenate([c[j] for c in chunks]) for j in range(5))
+
+
+def sample_cloud_batch(
+    frames: list[CloudFrame], n: int, rng, part_aware: bool, hands_from_cloud: bool = False,
+    free_points: int = 0,
+) -> CloudBatch:  # fmt: skip
+    """``n`` on-surface samples per frame (:func:`sample_cloud_frame`) and ``free_points``
+    from each frame's free-space pool (the frames must have been loaded with one)."""
+    parts = [sample_cloud_frame(f, n, rng, part_aware, hands_from_cloud) for f in frames]
+    t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
+    labels = parts[0][4]
+    free = None
+    if free_points:
+        if any(f.free is None or not len(f.free) for f in frames):
+            raise DataError("free-space samples need frames loaded with free_space=True")
+        free = torch.from_numpy(np.stack([f.free[rng.integers(0, len(f.free), free_points)]
+                                          for f in frames]))  # fmt: skip
+    return CloudBatch(t(0), t(1), t(2), t(3),
+                      None if labels is None else torch.from_numpy(labels), free)  # fmt: skip

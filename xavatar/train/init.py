@@ -16,6 +16,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
 from xavatar.body.base import BodyModel
 from xavatar.io import cache_dir
@@ -50,6 +51,8 @@ def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, rig: Rig) -> str:
     # pre-training sees the zero condition, so what the fields are conditioned on does not
     # change the start (and earlier caches keep their keys)
     model.pop("condition")
+    if model["geometry"] == "occupancy":  # added later: occupancy keys stay as they were
+        model.pop("geometry")
     spec = {"body": body.name, "vertices": body.num_vertices, "shape": body.subject_shape.tolist(),
             "model": model, "steps": steps, "version": INIT_VERSION}  # fmt: skip
     if rig.cache_tag():
@@ -84,6 +87,9 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
     )
     v = np.asarray(mesh.vertices)
     lo, hi = avatar.bbox_min.numpy(), avatar.bbox_max.numpy()
+    sdf = avatar.geometry == "sdf"
+    if sdf:  # signed distances to the body: nearest dense surface sample, sign from containment
+        tree = cKDTree(np.concatenate([mesh.sample(200_000, seed=seed), v]))
     priors = BodyPriors(body, rig=rig)
     params = [p for p in avatar.shape_net.parameters()]
     if not isinstance(field, VoxelSkinningField):
@@ -99,7 +105,12 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
         gt = torch.from_numpy(mesh.ray.contains_points(pts).astype(np.float32))
         x = torch.from_numpy(pts)
         logits = avatar.canonical_occupancy(x[None], cond)[0]
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, gt)
+        if sdf:  # an SDF avatar starts as the body's SDF (L1, as its RGB-D surface loss)
+            dist = torch.from_numpy(tree.query(pts)[0].astype(np.float32))
+            target = torch.where(gt > 0, -dist, dist)
+            loss = (avatar.canonical_sdf(x[None], cond)[0] - target).abs().mean()
+        else:
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, gt)
         if not isinstance(field, VoxelSkinningField):
             xs = x[: n // 2]
             loss = loss + 10 * torch.nn.functional.mse_loss(field(xs), weight_fn(xs))

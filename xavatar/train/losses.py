@@ -41,6 +41,7 @@ class BodyPriors:
         fh |= labels == PartLabel.EYES_MOUTH
         self.surface_points = body.canonical_vertices.detach()[fh]
         self.surface_weights = body.skinning_weights[fh]
+        self.body_points = body.canonical_vertices.detach()[labels == PartLabel.BODY]
         self._j = j
 
     def bone_points(self, generator: torch.Generator | None = None) -> Tensor:
@@ -52,9 +53,16 @@ class BodyPriors:
         a, b = self._j[self.bone_parent], self._j[self.bone_child]
         return (a[:, None] + t[..., None] * (b - a)[:, None]).reshape(-1, 3)
 
+    def eikonal_points(self, batch: int, count: int, sigma: float) -> Tensor:
+        """(B, count, 3) canonical samples of the eikonal loss: random body-labelled canonical
+        vertices plus N(0, sigma²) offsets (X-Avatar's RGB-D off-surface set)."""
+        dev = self.body_points.device
+        idx = torch.randint(0, len(self.body_points), (batch, count), device=dev)
+        return self.body_points[idx] + torch.randn(batch, count, 3, device=dev) * sigma
+
     def to(self, device) -> "BodyPriors":
         for k in ("bone_parent", "bone_child", "joints", "joint_targets", "surface_points",
-                  "surface_weights", "_j"):  # fmt: skip
+                  "surface_weights", "body_points", "_j"):  # fmt: skip
             setattr(self, k, getattr(self, k).to(device))
         return self
 
@@ -79,3 +87,25 @@ def surface_skinning_loss(avatar, priors: BodyPriors, count: int = 2000) -> Tens
     )
     w = avatar.deformer.weights(priors.surface_points[idx])
     return F.mse_loss(w, priors.surface_weights[idx])
+
+
+def sdf_surface_loss(sdf: Tensor, mask: Tensor) -> Tensor:
+    """Mean |sdf| (m) over the on-surface points where ``mask`` (same shape, bool) holds: every
+    observed RGB-D point lies on the surface (seed §2.6's L1 term)."""
+    return sdf.abs()[mask].mean() if mask.any() else sdf.sum() * 0.0
+
+
+def free_space_loss(sdf: Tensor, mask: Tensor) -> Tensor:
+    """Mean relu(−sdf) over free-space points where ``mask`` holds: a point the depth shows to
+    be empty must not be inside (no pull on points that are already outside)."""
+    return torch.relu(-sdf)[mask].mean() if mask.any() else sdf.sum() * 0.0
+
+
+def eikonal_loss(sdf_fn, xc: Tensor) -> Tensor:
+    """Mean (‖∇ sdf(xc)‖ − 1)² at points xc (…, 3); ``sdf_fn`` maps (…, 3) → (…) (e.g.
+    ``lambda x: avatar.canonical_sdf(x, cond)``)."""
+    with torch.enable_grad():
+        x = xc.detach().requires_grad_(True)
+        sdf = sdf_fn(x)
+        grad = torch.autograd.grad(sdf.sum(), x, create_graph=True)[0]
+    return (grad.norm(dim=-1) - 1).pow(2).mean()

@@ -1,10 +1,12 @@
-"""Fitting a neural avatar (X-Avatar, and SNARF as a configuration of it) from posed scans.
+"""Fitting a neural avatar (X-Avatar, and SNARF as a configuration of it) from posed scans
+(``mode="scan"``: an occupancy field) or RGB-D point clouds (``mode="rgbd"``: an SDF, seed §2.6).
 
 The run folder (:mod:`xavatar.run`) holds ``config.json`` and ``checkpoints/last.pt``; this
 module adds::
 
     RUN/log.csv            step, losses, seconds/iteration, points/second
-    RUN/val.csv            step, held-out occupancy accuracy
+    RUN/val.csv            step, held-out occupancy accuracy (scan) or held-out mean |SDF| of
+                           the test takes' depth points in mm (rgbd)
     RUN/tensorboard/       the same scalars, when the ``tensorboard`` package is installed
     RUN/refined_params/    with ``train.optimize_poses``: the refined train-frame parameters
                            (:mod:`xavatar.train.poses`), rewritten with every checkpoint
@@ -29,10 +31,11 @@ import torch
 from torch import Tensor, nn
 
 from xavatar.body.base import BodyModel, BodyParams
+from xavatar.body.parts import PartLabel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
-from xavatar.model.avatar import XAvatar
+from xavatar.model.avatar import SDF_SCALE, XAvatar
 from xavatar.progress import Progress
 from xavatar.run import (
     BodySpec,
@@ -46,7 +49,16 @@ from xavatar.run import (
 )
 from xavatar.train import losses as L
 from xavatar.train.config import NeuralConfig, TrainConfig
-from xavatar.train.data import Frame, PointBatch, load_frames, sample_batch
+from xavatar.train.data import (
+    CloudBatch,
+    CloudFrame,
+    Frame,
+    PointBatch,
+    load_cloud_frames,
+    load_frames,
+    sample_batch,
+    sample_cloud_batch,
+)
 from xavatar.train.init import initialise
 from xavatar.train.poses import REFINED_DIR, PoseOffsets, write_refined_params
 from xavatar.train.rig import make_rig
@@ -54,7 +66,10 @@ from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
-LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv", "pose_prior")
+LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv", "pose_prior", "sdf",
+              "eikonal", "free")  # fmt: skip
+#: What val.csv measures per mode (column name).
+VAL_METRIC = {"scan": "occupancy_accuracy", "rgbd": "surface_error_mm"}
 
 
 class TrainStep(nn.Module):
@@ -64,21 +79,74 @@ class TrainStep(nn.Module):
         super().__init__()
         self.avatar, self.priors, self.cfg = avatar, priors, cfg
 
-    def forward(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int) -> dict[str, Tensor]:
-        c = self.cfg
+    def forward(
+        self, batch: PointBatch | CloudBatch, cond: Tensor, tfs: Tensor, step: int
+    ) -> dict[str, Tensor]:
         a = self.avatar
         if hasattr(a.deformer.skinning, "clear_cache"):
             a.deformer.skinning.clear_cache()
-        out = a.query(batch.points, cond, tfs, batch.labels, differentiable=True)
-        terms = {"occ": L.occupancy_loss(out["logits"], batch.occupancy)}
-        if c.lambda_bone:
-            terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
+        terms = self._skinning_terms()
+        if isinstance(batch, CloudBatch):
+            terms.update(self._cloud_terms(batch, cond, tfs, step))
+        else:
+            terms.update(self._scan_terms(batch, cond, tfs, step))
+        terms["total"] = sum(getattr(self.cfg, f"lambda_{k}") * v for k, v in terms.items())
+        return terms
+
+    def _skinning_terms(self) -> dict[str, Tensor]:
+        c, a, terms = self.cfg, self.avatar, {}
         if c.lambda_joint:
             terms["joint"] = L.joint_skinning_loss(a, self.priors)
         if c.lambda_surface:
             terms["surface"] = L.surface_skinning_loss(a, self.priors)
         if c.lambda_tv and hasattr(a.deformer.skinning, "total_variation"):
             terms["tv"] = a.deformer.skinning.total_variation()
+        return terms
+
+    def _cloud_terms(self, batch: CloudBatch, cond: Tensor, tfs: Tensor, step: int):
+        """RGB-D (seed §2.6): L1 on the SDF of the observed points (min-pooled candidates,
+        with implicit-differentiation gradients, so the skinning learns from the surface too),
+        normals (L2 norm of the difference, as X-Avatar's RGB-D loss) and colours on a subset,
+        eikonal on canonical samples around the body; no bone occupancy term."""
+        c, a = self.cfg, self.avatar
+        points, labels, n = batch.points, batch.labels, batch.points.shape[1]
+        if batch.free is not None:  # one search for both sets; free points in the body group
+            points = torch.cat([points, batch.free], dim=1)
+            if labels is not None:
+                body = torch.full((batch.free.shape[1],), int(PartLabel.BODY), device=labels.device)
+                labels = torch.cat([labels, body.to(labels.dtype)])
+        out = a.query(points, cond, tfs, labels, differentiable=True)
+        sdf = out["logits"] / -SDF_SCALE
+        ok = out["converged"][:, :n] & (batch.weights > 0)
+        terms = {"sdf": L.sdf_surface_loss(sdf[:, :n], ok)}
+        if batch.free is not None:
+            terms["free"] = L.free_space_loss(sdf[:, n:], out["converged"][:, n:])
+        if c.lambda_eikonal:
+            xe = self.priors.eikonal_points(cond.shape[0], c.eikonal_points, c.eikonal_sigma)
+            terms["eikonal"] = L.eikonal_loss(lambda x: a.canonical_sdf(x, cond), xe)
+        use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
+        k = min(batch.points.shape[1], max(c.normal_points, c.color_points if use_rgb else 0))
+        if k and (c.lambda_normal > 0 or use_rgb):
+            # the batch is in part order: an evenly spread subset covers every part
+            sub = torch.linspace(0, batch.points.shape[1] - 1, k, device=cond.device).long()
+            normals, rgb = a.normals_and_color(
+                out["xc"][:, :n][:, sub], cond, tfs, color=use_rgb, create_graph=True
+            )
+            okk = ok[:, sub]
+            nk = min(k, c.normal_points)
+            if c.lambda_normal > 0 and okk[:, :nk].any():
+                diff = (normals[:, :nk] - batch.normals[:, sub[:nk]]).norm(dim=-1)
+                terms["normal"] = diff[okk[:, :nk]].mean()
+            if use_rgb and okk.any():
+                terms["rgb"] = (rgb - batch.colors[:, sub]).abs().sum(-1)[okk].mean()
+        return terms
+
+    def _scan_terms(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int):
+        c, a = self.cfg, self.avatar
+        out = a.query(batch.points, cond, tfs, batch.labels, differentiable=True)
+        terms = {"occ": L.occupancy_loss(out["logits"], batch.occupancy)}
+        if c.lambda_bone:
+            terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
         if c.lambda_normal > 0 or use_rgb:
             # surface points: find their canonical correspondences (full init set), then
@@ -94,7 +162,6 @@ class TrainStep(nn.Module):
                 terms["normal"] = diff[ok[:, :k]].mean()
             if use_rgb and ok.any():
                 terms["rgb"] = (rgb - batch.surface_colors).abs().sum(-1)[ok].mean()
-        terms["total"] = sum(getattr(c, f"lambda_{k}") * v for k, v in terms.items())
         return terms
 
 
@@ -115,6 +182,21 @@ def occupancy_accuracy(avatar: XAvatar, frames: list[Frame], points: int, rng, d
         correct += int((pred == gt).sum())
         total += len(gt)
     return correct / total
+
+
+def surface_error_mm(avatar: XAvatar, frames: list[CloudFrame], points: int, rng, device) -> float:
+    """Held-out RGB-D error: mean |SDF| (mm) of random depth points of each frame, queried
+    without part labels (as at inference).  Points without a converged correspondence count
+    with the SDF their fallback logit gives (+0.33 m): a field that loses them is penalised."""
+    total, count = 0.0, 0
+    for f in frames:
+        idx = rng.integers(0, len(f.points), points)
+        x = torch.from_numpy(f.points[idx])[None].to(device)
+        with torch.no_grad():
+            out = avatar.query(x, f.cond[None].to(device), f.tfs[None].to(device), None)
+        total += float((out["logits"][0] / -SDF_SCALE).abs().sum()) * 1000
+        count += points
+    return total / count
 
 
 def _rng_state(rng: np.random.Generator) -> str:
@@ -145,11 +227,12 @@ class RunLogger:
     ranks other than 0."""
 
     def __init__(
-        self, out: Path, resume_step: int | None, enabled: bool, tensorboard: bool
-    ) -> None:
+        self, out: Path, resume_step: int | None, enabled: bool, tensorboard: bool,
+        val_metric: str = VAL_METRIC["scan"],
+    ) -> None:  # fmt: skip
         """``resume_step``: continue the logs of a resumed run at this step — rows a killed run
         wrote after its last checkpoint are dropped, so every step is logged exactly once."""
-        self.enabled = enabled
+        self.enabled, self.val_metric = enabled, val_metric
         self.tb = None
         if not enabled:
             return
@@ -163,7 +246,7 @@ class RunLogger:
         self.log_rows, self.val_rows = csv.writer(self._log), csv.writer(self._val)
         if fresh:
             self.log_rows.writerow(["step", "total", *LOSS_TERMS, "s_per_it", "points_per_s"])
-            self.val_rows.writerow(["step", "occupancy_accuracy"])
+            self.val_rows.writerow(["step", val_metric])
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -183,13 +266,13 @@ class RunLogger:
                 self.tb.add_scalar(f"loss/{k}", v, step)
             self.tb.add_scalar("perf/s_per_it", dt, step)
 
-    def validation(self, step: int, accuracy: float) -> None:
+    def validation(self, step: int, value: float) -> None:
         if not self.enabled:
             return
-        self.val_rows.writerow([step, f"{accuracy:.5f}"])
+        self.val_rows.writerow([step, f"{value:.5f}"])
         self._val.flush()
         if self.tb is not None:
-            self.tb.add_scalar("val/occupancy_accuracy", accuracy, step)
+            self.tb.add_scalar(f"val/{self.val_metric}", value, step)
 
     def close(self) -> None:
         if self.enabled:
@@ -221,6 +304,7 @@ class Trainer:
         self.cfg = config.train
         self.device = check_device(device)
         self.rank, self.distributed = rank, distributed
+        self.mode = record.mode
         self.is_main = rank == 0
         self.start_step = 0
         self.init_info = {"cached": True, "seconds": 0.0}
@@ -235,11 +319,9 @@ class Trainer:
         torch.manual_seed(seed + self.rank)
         self.rng = np.random.default_rng(seed + self.rank)
         self.val_rng = np.random.default_rng(1234)
-        log.info("loading the train frames of %s", subject.root)
-        self.frames = load_frames(subject, "train", body)
-        self.val_frames = (
-            load_frames(subject, "test", body, every=4) if "test" in subject.takes else []
-        )
+        log.info("loading the train frames of %s (%s)", subject.root, self.mode)
+        self.frames = self._load(subject, body, "train")
+        self.val_frames = self._load(subject, body, "test", 4) if "test" in subject.takes else []
         rig = make_rig(body, self.cfg.rig)
         if self.cfg.optimize_poses:
             # offsets live with the body model (on the CPU): the bone transforms are computed
@@ -276,6 +358,15 @@ class Trainer:
         if opt_state is not None:
             self.opt.load_state_dict(opt_state)
 
+    def _load(self, subject: Subject, body: BodyModel, split: str, every: int = 1):
+        """Frames of ``split``: scans (scan mode) or point clouds (rgbd; free-space pools for
+        the train frames when the config samples them)."""
+        if self.mode != "rgbd":
+            return load_frames(subject, split, body, every)
+        free = self.cfg.free_points > 0 and split == "train"
+        return load_cloud_frames(subject, split, body, every, self.cfg.cloud_max_distance,
+                                 free_space=free, seed=self.record.seed)  # fmt: skip
+
     def resume(self) -> dict:
         """Model, step and RNG states from the last checkpoint; returns the optimiser state."""
         ckpt = load_checkpoint(self.out)
@@ -301,18 +392,14 @@ class Trainer:
             len(self.frames), c.frames_per_batch, replace=len(self.frames) < c.frames_per_batch
         )
         fs = [self.frames[i] for i in pick]
-        batch = sample_batch(
-            fs,
-            c.points_per_frame,
-            c.sigma,
-            self.rng,
-            c.part_aware,
-            c.normal_points,
-            c.color_points,
-            c.uniform_fraction,
-            c.uniform_pad,
-            hands_from_scan=self.poses is not None,
-        )
+        if self.mode == "rgbd":
+            batch = sample_cloud_batch(fs, c.points_per_frame, self.rng, c.part_aware,
+                                       hands_from_cloud=self.poses is not None,
+                                       free_points=c.free_points)  # fmt: skip
+        else:
+            batch = sample_batch(fs, c.points_per_frame, c.sigma, self.rng, c.part_aware,
+                                 c.normal_points, c.color_points, c.uniform_fraction,
+                                 c.uniform_pad, hands_from_scan=self.poses is not None)  # fmt: skip
         batch = _to(batch, self.device)
         if self.poses is not None:  # the frames' refined poses, differentiable
             cond, tfs = self.poses.inputs(self.body, torch.as_tensor(pick))
@@ -338,9 +425,10 @@ class Trainer:
         return values, batch.points.shape[0] * batch.points.shape[1]
 
     def validate(self) -> float:
-        return occupancy_accuracy(
-            self.avatar, self.val_frames, self.cfg.val_points, self.val_rng, self.device
-        )
+        """Held-out occupancy accuracy (scan) or mean |SDF| in mm (rgbd): VAL_METRIC."""
+        measure = surface_error_mm if self.mode == "rgbd" else occupancy_accuracy
+        return measure(self.avatar, self.val_frames, self.cfg.val_points, self.val_rng,
+                       self.device)  # fmt: skip
 
     def save(self, step: int) -> None:
         if not self.is_main:
@@ -362,9 +450,9 @@ class Trainer:
     # ---- the loop ------------------------------------------------------------------------
     def fit(self, steps: int) -> dict:
         c = self.cfg
-        logger = RunLogger(
-            self.out, self.start_step if self.resumed else None, self.is_main, c.tensorboard
-        )
+        metric = VAL_METRIC[self.mode]
+        logger = RunLogger(self.out, self.start_step if self.resumed else None, self.is_main,
+                           c.tensorboard, metric)  # fmt: skip
         last_save = time.perf_counter()
         history: list[tuple[float, float]] = []
         val_acc = None
@@ -373,7 +461,7 @@ class Trainer:
             if self.is_main and self.val_frames and self.start_step == 0:
                 val_acc = self.validate()
                 logger.validation(0, val_acc)
-                log.info("held-out occupancy accuracy at step 0: %.4f", val_acc)
+                log.info("held-out %s at step 0: %.4f", metric, val_acc)
             bar = Progress(desc="train", total=steps, initial=self.start_step, enabled=self.is_main)
             for step in range(self.start_step, steps):
                 t0 = time.perf_counter()
@@ -393,7 +481,7 @@ class Trainer:
                 if self.is_main and self.val_frames and (done % c.val_every == 0 or done == steps):
                     val_acc = self.validate()
                     logger.validation(done, val_acc)
-                    log.info("step %d: held-out occupancy accuracy %.4f", done, val_acc)
+                    log.info("step %d: held-out %s %.4f", done, metric, val_acc)
             bar.close()
         finally:
             logger.close()
@@ -407,7 +495,8 @@ class Trainer:
             "s_per_it": float(np.median(its)) if its else None,
             "first_loss": history[0][0] if history else None,
             "last_loss": history[-1][0] if history else None,
-            "val_accuracy": val_acc,
+            "val_accuracy": val_acc if self.mode == "scan" else None,
+            "val_surface_mm": val_acc if self.mode == "rgbd" else None,
             "init": self.init_info,
             "pose_offsets": self._offset_summary(),
         }
@@ -430,8 +519,14 @@ def pose_decay(step: int, steps: int, final: float = 0.01) -> float:
     return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
 
 
-def _to(batch: PointBatch, dev: torch.device) -> PointBatch:
-    for k in ("points", "occupancy", "surface", "surface_colors", "surface_normals"):
+def _to(batch: PointBatch | CloudBatch, dev: torch.device) -> PointBatch | CloudBatch:
+    if isinstance(batch, CloudBatch):
+        names = ("points", "normals", "colors", "weights")
+        if batch.free is not None:
+            batch.free = batch.free.to(dev)
+    else:
+        names = ("points", "occupancy", "surface", "surface_colors", "surface_normals")
+    for k in names:
         setattr(batch, k, getattr(batch, k).to(dev))
     if batch.labels is not None:
         batch.labels = batch.labels.to(dev)
@@ -468,14 +563,19 @@ def fit_neural(
     """Fit a neural method into the run folder ``out``; returns a summary (steps, seconds,
     s/it, first/last loss, validation accuracy).
 
-    ``config``: the method's resolved config (None with ``resume``: the run's own).  With
+    ``config``: the method's resolved config (None with ``resume``: the run's own); its
+    ``model.geometry`` must be the ``mode``'s (:data:`MODE_GEOMETRY`; a resumed run keeps its
+    own mode).  With
     ``resume`` the run continues exactly where its checkpoint left off (model, optimiser, step,
     torch and numpy RNG states); ``data``, ``config`` and ``seed`` may be left out, and if given
     must match the run's (only ``train.steps`` / ``max_steps`` may grow).
     """
-    if mode != "scan":
+    if mode not in MODE_GEOMETRY:
+        raise XAvatarError(f"unknown --mode {mode!r}; choose scan or rgbd")
+    if not resume and config is not None and config.model.geometry != MODE_GEOMETRY[mode]:
         raise XAvatarError(
-            "--mode rgbd is not implemented yet (training from RGB-D is a later issue)"
+            f"--mode {mode} trains the {MODE_GEOMETRY[mode]} geometry, but the config has "
+            f"--model.geometry {config.model.geometry} (leave it out: --mode picks the preset)"
         )
     check_device(device)
     out = Path(out)
@@ -512,6 +612,10 @@ def fit_neural(
             record.config = asdict(replace(config, train=replace(config.train, steps=steps)))
             write_run_record(out, record)
         return trainer.fit(steps)
+
+
+#: The geometry each input mode trains: occupancy from scans, an SDF from RGB-D (seed §2.6).
+MODE_GEOMETRY = {"scan": "occupancy", "rgbd": "sdf"}
 
 
 def _new_record(

@@ -27,6 +27,13 @@ class SynthConfig:
     """Also render a colour + depth image per frame (800 × 1200 × image_scale, FoV 30°)."""
     image_scale: float = 1.0
     """Scale of the RGB-D image size relative to the official 800 × 1200."""
+    depth_noise_mm: float = 0.0
+    """Kinect-like noise on the written depth images (needs --rgbd; colour, mask and scans are
+    unchanged): Gaussian noise of std depth_noise_mm · (z / z_ref)² on each pixel's depth z,
+    where z_ref is the camera depth of the subject's centre (so this is the std at the subject),
+    plus holes (depth 0) at grazing angles: a pixel whose surface normal makes an angle θ with
+    its viewing ray is dropped with probability smoothstep((θ − 60°) / 20°) — 0 up to 60°,
+    0.5 at 70°, 0.84 at 75°, 1 from 80°."""
     noise_mm: float = 0.0
     """Gaussian scan noise along the normal, standard deviation in mm."""
     holes: int = 0

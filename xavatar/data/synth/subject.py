@@ -4,7 +4,9 @@ The subject is the open Anny body (any phenotype) wearing a loose striped shirt,
 shoes and a hair volume (``garments.py``) with a painted UV texture (``texture.py``), performing
 train and test takes whose body motions, hand gestures and facial expressions are disjoint
 (``motions.py``).  Per frame it writes the watertight scan (``meshes_pkl``), the texture atlas,
-the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and cameras.
+the Anny registration (``ANNY/``), and with ``rgbd`` a colour + depth render and cameras (one
+view per frame, going once around the person over each take: :func:`_render_setup`);
+``depth_noise_mm`` corrupts only the written depth images (:func:`depth_sensor_noise`).
 ``minimal=True`` gives a minimally-clothed subject (the body surface itself, like GRAB);
 ``skirt=True`` adds a loose skirt joined by a boolean union (``skirt.py``), so the scans are no
 longer body vertices plus offsets (and no ``scan_to_body.npy`` is written).
@@ -76,6 +78,10 @@ def _check(cfg: SynthConfig) -> None:
         raise XAvatarError("--image-scale must be in 0.05..2")
     if cfg.noise_mm < 0 or cfg.holes < 0:
         raise XAvatarError("--noise-mm and --holes must be ≥ 0")
+    if cfg.depth_noise_mm < 0:
+        raise XAvatarError("--depth-noise-mm must be ≥ 0")
+    if cfg.depth_noise_mm > 0 and not cfg.rgbd:
+        raise XAvatarError("--depth-noise-mm adds noise to the depth renders: it needs --rgbd")
     if not 0 <= cfg.pose_noise_deg <= 45 or not 0 <= cfg.expression_noise <= 1:
         raise XAvatarError("--pose-noise-deg must be in 0..45 and --expression-noise in 0..1")
     if len(cfg.phenotype) != 6 or not all(0 <= x <= 1 for x in cfg.phenotype):
@@ -288,6 +294,7 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
             cams = None
             if cfg.rgbd:
                 cams = _render_setup(take_dir, posed[0], cfg, len(frames))
+            split_id = 0 if split == "train" else 1
             for i, (frame, fields) in enumerate(zip(frames, params_to_dicts(params), strict=True)):
                 scan = builder.scan(posed[i], poses[i].rotations, rng, posed_joints[i])
                 write_scan_pkl(take_dir / "meshes_pkl" / f"mesh-f{frame:05d}.pkl", scan)
@@ -300,7 +307,10 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
                     reg = trimesh.Trimesh(vertices, body.faces.numpy(), process=False)
                     reg.export(take_dir / sub / f"mesh-f{frame:05d}_anny.ply")
                 if cams is not None:
-                    _render_frame(take_dir, frame, i, scan, builder.atlas, cams)
+                    # its own generator per frame: scans, colour and masks stay byte-identical
+                    depth_rng = np.random.default_rng([cfg.seed, 20, split_id, k, frame])
+                    _render_frame(take_dir, frame, i, scan, builder.atlas, cams,
+                                  cfg.depth_noise_mm, depth_rng)  # fmt: skip
                 bar.update(1)
             takes_meta.append({"split": split, "take": take_dir.name, "frames": len(frames),
                                **asdict(spec)})  # fmt: skip
@@ -314,30 +324,76 @@ def synthesize_subject(out: str | Path, cfg: SynthConfig, force: bool = False) -
 
 
 def _render_setup(take_dir: Path, first_frame: np.ndarray, cfg: SynthConfig, n: int):
+    """Cameras of a take's ``n`` RGB-D frames: the official orbit of 100 cameras (radius 6 m
+    around the first frame's centre, raised by 0.6 × body height), frame i of n using camera
+    (25 + round(100 i / n)) mod 100, so that each take goes once around the person (a person
+    turning in front of a depth camera).  The official script uses camera (i + 25) mod 100,
+    which for a short take sees only a narrow arc and never the person's back.
+
+    Writes ``render/cameras.npz``; returns (K (3, 3), extrinsics (n, 4, 4), width, height,
+    z_ref (n,) camera depth of the subject's centre in each frame).
+    """
     from xavatar.render.camera import orbit_cameras
 
     w, h = round(800 * cfg.image_scale), round(1200 * cfg.image_scale)
     center = first_frame.mean(0)
     height = first_frame[:, 1].max() - first_frame[:, 1].min()
     k, ext = orbit_cameras(center, radius=6.0, height=0.6 * height, count=100, width=w, height_px=h)
-    per_frame = ext[(np.arange(n) + 25) % 100]  # frame i uses camera (i + 25) mod 100
+    i = np.arange(n)
+    per_frame = ext[(25 + (200 * i + n) // (2 * n)) % 100]  # round half up, in integers
+    z_ref = per_frame[:, 2, :3] @ center + per_frame[:, 2, 3]
     for sub in ("image", "depth", "mask"):
         (take_dir / "render" / sub).mkdir(parents=True, exist_ok=True)
     np.savez(take_dir / "render" / "cameras.npz", intrinsic=k, extrinsic=per_frame)
-    return k, per_frame, w, h
+    return k, per_frame, w, h, z_ref
 
 
-def _render_frame(take_dir, frame, i, scan: ScanMesh, atlas, cams) -> None:
+def depth_sensor_noise(
+    depth: np.ndarray,
+    normal: np.ndarray,
+    rays: np.ndarray,
+    z_ref: float,
+    std_mm: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Kinect-like corruption of a rendered depth image (``SynthConfig.depth_noise_mm``).
+
+    depth (H, W) camera-z metres, 0 = background; normal (H, W, 3) the surface normals of the
+    render; rays (H·W, 3) or (H, W, 3) unit viewing directions → noisy depth (H, W) float32.
+    Each foreground pixel gets Gaussian noise of std ``std_mm · (z / z_ref)²`` (the error of a
+    structured-light / time-of-flight sensor grows with depth squared) and is dropped (0) with
+    probability smoothstep((θ − 60°) / 20°), θ the angle between its normal and its ray: little
+    light comes back from surfaces seen edge-on.  Draws two (H, W) arrays from ``rng``.
+    """
+    fg = depth > 0
+    gauss = rng.standard_normal(depth.shape)
+    u = rng.random(depth.shape)
+    cos = np.abs(np.einsum("hwi,hwi->hw", normal, rays.reshape(normal.shape)))
+    t = np.clip((np.degrees(np.arccos(np.clip(cos, 0, 1))) - 60) / 20, 0, 1)
+    hole = u < t * t * (3 - 2 * t)
+    z = depth.astype(np.float64)
+    noisy = z + std_mm / 1000 * (z / z_ref) ** 2 * gauss
+    return np.where(fg & ~hole, noisy, 0).astype(np.float32)
+
+
+def _render_frame(
+    take_dir, frame, i, scan: ScanMesh, atlas, cams, depth_noise_mm=0.0, rng=None
+) -> None:
     import imageio.v3 as iio
 
     from xavatar.render.camera import Camera
     from xavatar.render.raycast import render_mesh
 
-    k, ext, w, h = cams
+    k, ext, w, h, z_ref = cams
     mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
-    r = render_mesh(mesh, Camera(k, ext[i], w, h), face_uvs=scan.uvs[scan.faces], atlas=atlas)
+    camera = Camera(k, ext[i], w, h)
+    r = render_mesh(mesh, camera, face_uvs=scan.uvs[scan.faces], atlas=atlas)
     iio.imwrite(take_dir / "render" / "image" / f"color_{frame:06d}.png", r.color)
-    write_depth(take_dir / "render" / "depth" / f"depth_{frame:06d}.tiff", r.depth)
+    depth = r.depth
+    if depth_noise_mm > 0:
+        rays = camera.pixel_rays()[1]
+        depth = depth_sensor_noise(depth, r.normal, rays, z_ref[i], depth_noise_mm, rng)
+    write_depth(take_dir / "render" / "depth" / f"depth_{frame:06d}.tiff", depth)
     iio.imwrite(
         take_dir / "render" / "mask" / f"mask_{frame:06d}.png", r.mask.astype(np.uint8) * 255
     )

@@ -1,0 +1,158 @@
+"""RGB-D training (seed §2.6): point-cloud frames, their sampling, a short run, PINA, errors."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from tests.conftest import small_config
+from xavatar.body import PartLabel
+from xavatar.cli import main
+from xavatar.data.subject_body import open_subject_body
+from xavatar.data.xhumans import Subject
+from xavatar.errors import DataError, XAvatarError
+from xavatar.methods import get_method, load_run
+from xavatar.run import read_run_record
+from xavatar.train.data import CLOUD_SHARES, load_cloud_frames, sample_cloud_batch
+
+XAVATAR = get_method("xavatar")
+#: RGB-D runs at test sizes (on top of conftest.SMALL).
+SMALL_RGBD = {"train__eikonal_points": 200, "train__val_points": 400}
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def rgbd_config(method="xavatar", **fields):
+    config = small_config(method, **{**SMALL_RGBD, **fields})
+    rgbd = get_method(method).config("quick", "rgbd")
+    config.model, train = rgbd.model, rgbd.train
+    for k, v in vars(config.train).items():  # the test sizes on top of the RGB-D preset
+        if k in ("points_per_frame", "normal_points", "color_points", "val_points", "log_every",
+                 "rgb_start", "val_every", "eikonal_points", "steps"):  # fmt: skip
+            setattr(train, k, v)
+    config.train = train
+    return config
+
+
+@pytest.fixture(scope="module")
+def cloud_frames(tiny_subject, anny_body):
+    subject = Subject.open(tiny_subject)
+    return load_cloud_frames(subject, "train", open_subject_body(subject, None, None))
+
+
+def test_cloud_frames_lie_on_the_scan_and_carry_registration_labels(cloud_frames, tiny_subject):
+    """Each depth point back-projects onto its frame's scan (translation-free, as the
+    registration), with normals from the depth that agree with the scan's."""
+    import trimesh
+
+    from xavatar.data.params import read_take_params
+    from xavatar.data.xhumans import read_scan_pkl
+
+    subject = Subject.open(tiny_subject)
+    f = cloud_frames[0]
+    take = next(t for t in subject.all_takes("train") if t.name == f.take)
+    scan = read_scan_pkl(take.mesh_file(f.frame))
+    transl = read_take_params(take, open_subject_body(subject, None, None)).transl[0].numpy()
+    mesh = trimesh.Trimesh(scan.vertices - transl, scan.faces, process=False)
+    closest, dist, tri = trimesh.proximity.closest_point(mesh, f.points[::20])
+    assert np.median(dist) < 0.002, np.median(dist)  # on the surface (renders of the scan)
+    cos = np.abs((mesh.face_normals[tri] * f.normals[::20]).sum(-1))
+    assert np.median(cos) > 0.95
+    assert set(np.unique(f.labels)) <= {int(p) for p in PartLabel}
+    assert (f.labels == PartLabel.BODY).mean() > 0.3
+    assert f.colors.min() >= 0 and f.colors.max() <= 1
+
+
+def test_part_aware_cloud_sampling_snaps_hands_to_the_registration(cloud_frames):
+    rng = np.random.default_rng(0)
+    batch = sample_cloud_batch(cloud_frames[:2], 1200, rng, part_aware=True)
+    n = batch.points.shape[1]
+    labels = batch.labels.numpy()
+    scale = n / sum(CLOUD_SHARES.values())
+    assert abs((labels == PartLabel.BODY).sum() - CLOUD_SHARES["body"] * scale) <= 2
+    for b, f in enumerate(cloud_frames[:2]):
+        reg = np.asarray(f.registration.vertices)
+        for lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND):
+            cols = labels == lab
+            w = batch.weights[b, cols].numpy()
+            assert np.all(w == w[0])  # a part is in or out as a whole
+            if w[0] > 0:  # visible: the points are registration hand vertices
+                d = np.min(np.linalg.norm(batch.points[b, cols].numpy()[:, None] - reg[None],
+                                          axis=-1), axis=1)  # fmt: skip
+                assert d.max() < 1e-6
+            else:  # not visible in this frame: the frame has no point of that part
+                assert not (f.labels == lab).any()
+    plain = sample_cloud_batch(cloud_frames[:2], 300, rng, part_aware=False)
+    assert plain.labels is None and plain.points.shape == (2, 300, 3)
+    assert float(plain.weights.min()) == 1.0
+
+
+@pytest.mark.slow
+def test_short_rgbd_training_lowers_loss_and_held_out_surface_error(tiny_subject, tmp_path):
+    out = tmp_path / "run"
+    config = rgbd_config(train__steps=24, train__val_every=24, train__rgb_start=12,
+                         train__points_per_frame=400)  # fmt: skip
+    s = XAVATAR.fit(tiny_subject, out, config, mode="rgbd")
+    rows = _rows(out / "log.csv")
+    sdf = [float(r["sdf"]) for r in rows]
+    assert np.mean(sdf[-6:]) < 0.8 * np.mean(sdf[:6]), (sdf[:6], sdf[-6:])
+    assert rows[-1]["occ"] == "nan" and rows[-1]["bone"] == "nan"  # no occupancy, no bones
+    assert rows[-1]["eikonal"] != "nan" and rows[-1]["rgb"] != "nan"
+    val = _rows(out / "val.csv")
+    first, last = float(val[0]["surface_error_mm"]), float(val[-1]["surface_error_mm"])
+    assert last < 0.9 * first, (first, last)
+    assert s["val_surface_mm"] == pytest.approx(last, abs=1e-4) and s["val_accuracy"] is None
+    record = read_run_record(out)
+    assert record.mode == "rgbd" and record.config["model"]["geometry"] == "sdf"
+    model, _ = load_run(out)  # an SDF run animates through the same zero level set
+    body = model.body
+    params = body.zero_params(1)
+    mesh = model.posed_meshes(params, 48, "fast")(0)
+    assert len(mesh.vertices) > 500 and mesh.colors.shape == mesh.vertices.shape
+
+
+def test_pina_is_snarf_in_rgbd_mode(tiny_subject, tmp_path):
+    out = tmp_path / "pina"
+    args = ["baseline", "pina", "--data", str(tiny_subject), "--out", str(out),
+            "--max-steps", "1", "--train.points-per-frame", "200", "--train.val-every", "1000",
+            "--train.eikonal-points", "100", "--train.val-points", "100"]  # fmt: skip
+    assert main(args) == 0
+    record = read_run_record(out)
+    cfg = record.config
+    assert record.method == "snarf" and record.mode == "rgbd"
+    assert cfg["model"]["geometry"] == "sdf" and cfg["model"]["condition"] == "pose"
+    assert cfg["train"]["part_aware"] is False and cfg["train"]["rig"] == "body_only"
+    assert cfg["train"]["lambda_bone"] == 0 and cfg["train"]["lambda_eikonal"] == 0.5
+    assert get_method("snarf").rgbd_display_name == "PINA"
+
+
+def test_rgbd_input_errors(tiny_subject, minimal_subject, tmp_path, capsys):
+    cases = [
+        # the minimal subject has no RGB-D renders
+        (["train", "--data", str(minimal_subject), "--out", str(tmp_path / "a"), "--mode",
+          "rgbd"], "missing file"),  # fmt: skip
+        (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "b"), "--mode", "rgbd",
+          "--model.geometry", "occupancy"], "--mode rgbd trains the sdf geometry"),  # fmt: skip
+        (["baseline", "pina", "--data", str(tiny_subject), "--out", str(tmp_path / "c"),
+          "--mode", "scan"], "RGB-D only"),  # fmt: skip
+        (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "d"), "--mode", "rgbd",
+          "--train.cloud-max-distance", "0.00001"],
+         "within 1e-05 m of the registration"),  # fmt: skip
+    ]
+    for args, needle in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err
+    with pytest.raises(XAvatarError, match="geometry"):
+        XAVATAR.fit(tiny_subject, tmp_path / "e", small_config(), mode="rgbd")
+    assert not (tmp_path / "e").exists()  # refused before anything was written
+
+
+def test_cloud_frames_refuse_far_clouds(tiny_subject, anny_body):
+    subject = Subject.open(tiny_subject)
+    with pytest.raises(DataError, match="within"):
+        load_cloud_frames(subject, "test", open_subject_body(subject, None, None),
+                          max_distance=1e-6)  # fmt: skip
