@@ -89,3 +89,55 @@ def test_penetration_term_sees_a_hand_inside_the_torso(anny_body):
         state.rotations[0, arm] = torch.tensor([0.0, 0.0, -2.2])
         folded = fitter.penetration_energy(*fitter.pose(state))
     assert rest < 1e-3 and folded > 0.1, (float(rest), float(folded))
+
+
+def test_joint_landmarks_rotating_mask_and_temporal_terms(anny_body):
+    """Joints as landmarks; bones outside ``rotating`` keep their start; the temporal terms
+    make a noisy sequence fit smoother and closer to the truth."""
+    from xavatar.fitting.landmarks import LandmarkRegressor
+
+    body = anny_body
+    poser = Poser(body, expressions=False)
+    assert poser.expression_basis.shape[0] == 0
+    names = ["root", "upperleg01.L", "lowerleg01.L", "foot.L", "upperleg01.R", "lowerleg01.R",
+             "foot.R", "spine01", "neck01", "head", "upperarm01.L", "lowerarm01.L", "wrist.L",
+             "upperarm01.R", "lowerarm01.R", "wrist.R"]  # fmt: skip
+    joints = [body.bone_names.index(n) for n in names]
+    reg = LandmarkRegressor.of_joints(names, joints, poser.num_vertices)
+    t = 16
+    rotations = torch.zeros(t, body.num_bones, 3)
+    phase = torch.linspace(0, 3.0, t)[:, None]
+    for n in names[1:-1]:  # smooth swings of the bones whose child is a landmark
+        rotations[:, body.bone_names.index(n)] = 0.3 * torch.sin(phase + len(n)) * torch.ones(3)
+    transl = torch.zeros(t, 3)
+    transl[:, 2] = torch.linspace(0, 0.5, t)
+    with torch.no_grad():
+        truth = poser(rotations, transl)[1][:, joints]
+    # the regressor reads the joints: landmarks of the true pose are the true joints
+    with torch.no_grad():
+        v, j = poser(rotations[:2], transl[:2])
+    assert torch.allclose(reg(v, j), truth[:2])
+    noisy = truth + 0.01 * torch.randn(truth.shape, generator=torch.Generator().manual_seed(0))
+    rotating = torch.zeros(body.num_bones, dtype=torch.bool)
+    rotating[[0] + joints[1:-1]] = True
+    fitter = Fitter(body, poser, reg, {"all": np.arange(len(names))}, rotating=rotating)
+    start = fitter.initial_state(t)
+    start.transl = transl.clone()
+    start.rotations[:, body.bone_names.index("jaw")] = 0.2  # not rotating: must stay
+    conf = torch.ones(noisy.shape[:2])
+    results, state = {}, start
+    for label, smooth in (("plain", {}), ("temporal", {"temporal": 0.35, "temporal_rotation": 0.3,
+                                                       "temporal_order": 3})):  # fmt: skip
+        # the temporal stage refines the plain fit (stages run one after another)
+        stage = Stage(label, ("global", "transl", "body"), 8, landmarks={"all": 1.0},
+                      sigma_cm=20.0, pose_prior=1e-4, **smooth)  # fmt: skip
+        state, log = fitter.run(state, [stage], noisy, conf)
+        assert log[0]["energy_end"] < log[0]["energy_start"]
+        assert torch.equal(state.rotations[:, ~rotating], start.rotations[:, ~rotating])
+        with torch.no_grad():
+            fitted = poser(state.rotations, state.transl)[1][:, joints]
+        jerk = (fitted[3:] - 3 * fitted[2:-1] + 3 * fitted[1:-2] - fitted[:-3]).norm(dim=-1)
+        results[label] = (float((fitted - truth).norm(dim=-1).mean()), float(jerk.mean()))
+    (e_plain, j_plain), (e_smooth, j_smooth) = results["plain"], results["temporal"]
+    # measured: error 11.6 → 6.5 mm, jerk 46.8 → 3.2 mm/frame³
+    assert e_smooth < 0.8 * e_plain and j_smooth < 0.3 * j_plain, results

@@ -27,8 +27,12 @@ def test_anny_poser_matches_the_backend(anny_body):
 def test_smplx_poser_leaves_out_only_pose_correctives(smplx_body):
     params = random_params(smplx_body, batch_size=2, scale=0.2)
     # the rest skeleton (flat hands: zero hand pose is SMPL-X's curled hand mean) + expression
-    no_pose = params_from_rotations(smplx_body, torch.zeros(1, smplx_body.num_bones, 3),
-                                    torch.tensor([[0.1, -0.2, 0.3]]), params.expression[:1])
+    no_pose = params_from_rotations(
+        smplx_body,
+        torch.zeros(1, smplx_body.num_bones, 3),
+        torch.tensor([[0.1, -0.2, 0.3]]),
+        params.expression[:1],
+    )
     poser = Poser(smplx_body, top_k=0)
     v_err, j_err = _max_error(poser, smplx_body, no_pose)
     assert v_err < 1e-5 and j_err < 1e-5  # rest pose + expression + translation: exact
@@ -65,3 +69,13 @@ def test_poser_gradients_match_finite_differences(anny_body):
         fd = (poser(plus, tr, ex, vertices=pick)[0].sum()
               - poser(minus, tr, ex, vertices=pick)[0].sum()) / (2 * eps)  # fmt: skip
         assert abs(fd.item() - rot.grad[0, j, axis].item()) < 1e-5 * max(1.0, abs(fd.item()))
+
+
+def test_poser_without_expressions_is_the_backend_at_zero_expression(anny_body):
+    params = random_params(anny_body, batch_size=2, scale=0.3, expression=False)
+    poser = Poser(anny_body, expressions=False)
+    assert poser.expression_basis.shape[0] == 0
+    v_err, j_err = _max_error(poser, anny_body, params)
+    assert v_err < 1e-3 and j_err < 2e-5
+    back = poser.params_of(poser.rotations_of(params), params.transl, torch.zeros(2, 0))
+    assert back.expression.shape == params.expression.shape and not back.expression.any()

@@ -67,6 +67,33 @@ def smooth_anny_motion(body, bones: list[str], frames: int, fps: float, seed: in
     return params, torch.stack(glob, 1).numpy()
 
 
+def walk(body, frames: int, fps: float = 30.0):
+    """BodyParams of a walk on any body model (bones by slot): hips, knees, ankles and arms
+    swing about the lateral axis, the spine twists, the body turns and moves forward (1.1 m/s);
+    the height is left for the caller (transl Y = 0)."""
+    from xavatar.motion.kinematics import params_from_rotations
+    from xavatar.motion.skeletons import TARGET_BONES
+
+    def bone(slot):
+        return body.bone_names.index(
+            slot if body.name == "smplx" else TARGET_BONES[body.name][slot][0]
+        )
+
+    t = torch.arange(frames) / fps
+    w = 2 * np.pi * 0.9  # strides per second
+    aa = torch.zeros(frames, body.num_bones, 3)
+    for side, phase in (("left", 0.0), ("right", np.pi)):
+        aa[:, bone(f"{side}_hip"), 0] = -0.4 * torch.sin(w * t + phase)
+        aa[:, bone(f"{side}_knee"), 0] = 0.35 + 0.35 * torch.sin(w * t + phase - 1.2)
+        aa[:, bone(f"{side}_ankle"), 0] = -0.15 * torch.sin(w * t + phase + 0.5)
+        aa[:, bone(f"{side}_shoulder"), 0] = 0.3 * torch.sin(w * t + phase + np.pi)
+    aa[:, bone("spine2"), 1] = 0.1 * torch.sin(w * t)
+    aa[:, 0, 1] = 0.3 * t  # turning
+    transl = torch.zeros(frames, 3)
+    transl[:, 2] = 1.1 * t
+    return params_from_rotations(body, aa, transl)
+
+
 def skeleton_bvh(
     path,
     body,

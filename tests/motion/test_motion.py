@@ -1,4 +1,5 @@
-"""Motion import / export: BVH parsing, rotation transfer, round trips, IK, ARKit faces, CLI."""
+"""Motion import / export: BVH parsing, rotation transfer, round trips, ARKit faces, CLI (the joint
+fit: test_fit.py; the floor: test_floor.py)."""
 
 import json
 
@@ -16,7 +17,7 @@ from xavatar.motion.export import write_body_bvh, write_body_npz
 from xavatar.motion.importer import import_motion, motion_params
 from xavatar.motion.kinematics import forward_kinematics, forward_kinematics_reference, to_matrix
 from xavatar.motion.retarget import finger_error_split
-from xavatar.motion.skeletons import SMPLX_JOINTS, TARGET_BONES
+from xavatar.motion.skeletons import SMPLX_JOINTS
 
 _UNMAPPED = ("LHipJoint", "RHipJoint", "LeftFingerBase", "RightFingerBase")
 
@@ -162,26 +163,6 @@ def test_bvh_onto_smplx_stands_and_faces_forward(smplx_body, anny_body, tmp_path
     cos = torch.nn.functional.cosine_similarity(lat_t, lat_s, dim=-1)
     assert float(cos.min()) > 0.95
     assert body_mm < 60.0  # proportions differ; reported per joint
-
-
-def test_joint_positions_fit(anny_body, tmp_path):
-    body = anny_body
-    names = [n for n in SMPLX_JOINTS if n in TARGET_BONES["anny"]]
-    bones = [TARGET_BONES["anny"][n][0] for n in names]
-    params, _ = smooth_anny_motion(body, bones, 20, 30.0, seed=2)
-    ref = _joints(body, params)
-    clean = ref[:, [body.bone_names.index(b) for b in bones]].numpy()
-    for noise, body_lim, finger_lim in ((0.0, 15.0, 8.0), (0.01, 25.0, 25.0)):
-        joints = clean + np.random.default_rng(0).normal(0, noise, clean.shape)
-        zup = joints @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]).T  # give it Z up
-        np.savez(tmp_path / "j.npz", joints=zup, names=np.array(names), fps=30.0, up="z")
-        got, report = motion_params(tmp_path / "j.npz", body, 30.0)
-        idx = [body.bone_names.index(b) for b in bones]
-        e = (_joints(body, got)[:, idx] - ref[:, idx]).norm(dim=-1) * 1000
-        finger = torch.tensor(["finger" in b for b in bones])
-        assert float(e[:, ~finger].mean()) < body_lim and float(e[:, finger].mean()) < finger_lim
-        jerk = report["jerk_mm_per_frame3"]
-        assert jerk["output"] <= max(jerk["input"], 1.0) * 1.1
 
 
 def test_amass_smplh_onto_anny_without_smplx_files(anny_body, tmp_path):

@@ -1,14 +1,17 @@
 """Staged fitting of a body model to 3D landmarks and, optionally, to a scan surface.
 
-The library behind ``xavatar register`` (and meant for any "body to 3D points" fit): the
-stages of seed Tab. 5 / smplify-x in spirit — global orientation + translation, + body pose,
-+ shape, + scan surface, hands, face + expression — each a :class:`Stage` naming what is free,
-which landmark groups count and the weights of the priors.  Every stage runs Adam on
+The library behind ``xavatar register`` and the joint-position IK of ``xavatar motion import``
+(any "body to 3D points" fit): the stages of seed Tab. 5 / smplify-x in spirit — global
+orientation + translation, + body pose, + shape, + scan surface, hands, face + expression —
+each a :class:`Stage` naming what is free, which landmark groups count and the weights of the
+priors.  Every stage minimises (L-BFGS or Adam)
 
     E = Σ_g λ_g Σ_l∈g c_l ρ(‖x_l − y_l‖) / Σ c        landmark terms, GMoF ρ with σ (cm units)
       + λ_s2m ρ((s − v)·n_v) + λ_m2s ρ((v − q)·n_q)    scan → body and body → scan, point-to-plane
       + λ_pose ‖θ_body‖² + λ_hand ‖θ_hands‖² + λ_expr ‖ψ‖² + λ_jaw ‖θ_jaw‖² + λ_shape ‖Δβ‖²
       + λ_pen E_penetration                           vertices inside other parts' capsules
+      + λ_t ‖Δᵏx‖² + λ_tr ‖Δᵏ⁻¹ω · lever‖²            a batch that is a sequence of frames:
+                                                      differences of order k over time
 
 with the fast :class:`~xavatar.fitting.poser.Poser` (rotations relative to the rest skeleton,
 so ‖θ‖² pulls towards straight limbs and flat hands).  Priors need no gated files.
@@ -23,7 +26,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from xavatar.body.base import BodyModel
-from xavatar.body.lbs import matrix_to_axis_angle
+from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
 from xavatar.body.pose import bone_fields
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
@@ -60,6 +63,17 @@ class Stage:
     sigma_cm: float | None = None
     """GMoF scale of this stage's distance terms (None: the fitter's); large early (≈ L2, so
     far landmarks still pull), small late (robust to wrong detections and clothing)."""
+    temporal: float = 0.0
+    """For a batch that is a sequence of frames: weight of the squared difference of order
+    ``temporal_order`` over frames (cm² per frame^2k, mean over frames and landmarks) of the
+    stage's landmarks, so that noise in the targets does not become frame-to-frame jitter."""
+    temporal_order: int = 2
+    """2: acceleration; 3: jerk (leaves constant accelerations alone, so the first and last
+    frames of a curved path are pulled less)."""
+    temporal_rotation: float = 0.0
+    """The same on the free bones' rotations, as the change of their frame-to-frame rotation
+    seen at each bone's far end (Δω · lever, cm, summed over bones): smooths what the
+    landmarks do not see (twist about a straight limb)."""
 
 
 @dataclass
@@ -139,6 +153,8 @@ class Fitter:
         sigma_cm: GMoF scale of all distance terms.
         max_match: scan/body pairs farther apart than this (m) are ignored.
         shape_bounds: allowed range of build shape + offset (Anny phenotype: [0, 1]).
+        rotating: (J,) bool, the bones any stage may turn (default all); the others keep the
+            rotation they start with (motion IK: bones with no target below them stay at rest).
     """
 
     def __init__(
@@ -150,6 +166,7 @@ class Fitter:
         sigma_cm: float = 3.0,
         max_match: float = 0.05,
         shape_bounds: tuple[float, float] | None = None,
+        rotating: Tensor | None = None,
     ) -> None:
         self.body, self.poser, self.regressor = body, poser, regressor
         self.groups = {k: torch.as_tensor(np.asarray(v), dtype=torch.long)
@@ -160,10 +177,11 @@ class Fitter:
         fields = bone_fields(body)
         j = body.num_bones
         self.masks = {}
+        keep = torch.ones(j, 1) if rotating is None else rotating.reshape(j, 1).float()
         for name, fld in _FIELD_OF.items():
             m = torch.zeros(j, 1)
             m[fields[fld]] = 1.0
-            self.masks[name] = m
+            self.masks[name] = m * keep
         self.faces = body.faces
         self._segments = _bone_segments(body)
         # landmark-only stages pose just the vertices the regressor reads
@@ -246,6 +264,36 @@ class Fitter:
         s2m = (np.flatnonzero(ok), torch.from_numpy(vi[ok]))
         return m2s, s2m
 
+    def temporal_energy(self, lm: Tensor, state: FitState, stage: Stage) -> Tensor:
+        """Differences of order k = ``stage.temporal_order`` over the batch (consecutive
+        frames) of the stage's landmarks (B, L, 3) and of the free bones' rotations:
+        λ_t mean ‖Δᵏx‖² + λ_tr Σ_bones mean ‖Δᵏ⁻¹ω · lever‖² (cm²), ω_t the rotation from
+        frame t to t + 1 (the skew part of R_{t+1} R_tᵀ: sin θ · axis, free of axis-angle's
+        wrap at π)."""
+        k = stage.temporal_order
+        e = lm.new_zeros(())
+        if lm.shape[0] <= k:
+            return e
+        if stage.temporal > 0:
+            used = [self.groups[g] for g, w in stage.landmarks.items() if w and g in self.groups]
+            idx = torch.unique(torch.cat(used)) if used else torch.arange(lm.shape[1])
+            d = torch.diff(lm[:, idx] * 100.0, n=k, dim=0)
+            e = e + stage.temporal * d.square().sum(-1).mean()
+        bones = self.stage_mask(stage)[:, 0].nonzero()[:, 0]
+        if stage.temporal_rotation > 0 and len(bones):
+            r = axis_angle_to_matrix(state.rotations[:, bones])  # (B, n, 3, 3)
+            step = r[1:] @ r[:-1].transpose(-1, -2)
+            skew = step - step.transpose(-1, -2)
+            omega = 0.5 * torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1)
+            d = torch.diff(omega, n=k - 1, dim=0) * self.lever[bones] * 100.0
+            e = e + stage.temporal_rotation * d.square().sum((-1, -2)).mean()
+        return e
+
+    def stage_mask(self, stage: Stage) -> Tensor:
+        """(J, 1) 1 for the bones ``stage`` may rotate."""
+        return sum((self.masks[k] for k in stage.free if k in self.masks),
+                   torch.zeros_like(self.masks["body"])).clamp(max=1.0)  # fmt: skip
+
     def prior_energy(self, state: FitState, stage: Stage) -> Tensor:
         rot = state.rotations
         sq = rot.square().sum(-1)  # (B, J)
@@ -300,8 +348,7 @@ class Fitter:
         unknown = set(stage.free) - set(FREE)
         if unknown:
             raise ValueError(f"stage {stage.name}: unknown free parameters {sorted(unknown)}")
-        mask = sum((self.masks[k] for k in stage.free if k in self.masks),
-                   torch.zeros_like(self.masks["body"]))  # fmt: skip
+        mask = self.stage_mask(stage)
         # rotations are optimised as u = θ · lever (metres of motion at the bone's far end),
         # so a finger and the spine get gradients of the same scale (a diagonal
         # preconditioner; without it L-BFGS crawls on the hands)
@@ -370,6 +417,8 @@ class Fitter:
             lm = self.regressor(vertices, joints)
         sigma = self.sigma if stage.sigma_cm is None else stage.sigma_cm
         e = self.landmark_energy(lm, targets, confidence, stage.landmarks, sigma)
+        if stage.temporal > 0 or stage.temporal_rotation > 0:
+            e = e + self.temporal_energy(lm, state, stage)
         if surface:
             e = e + self.surface_energy(vertices, scans, stage, sigma)
         if stage.penetration > 0:

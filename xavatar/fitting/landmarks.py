@@ -39,6 +39,14 @@ class LandmarkRegressor:
                 "weight": self.weight.numpy(), "residual": self.residual}  # fmt: skip
 
     @staticmethod
+    def of_joints(names: list[str], joints: list[int], num_vertices: int) -> "LandmarkRegressor":
+        """Landmarks that are body joints themselves: ``joints`` (L,) indices into the body's
+        (J,) joints, ``num_vertices`` V of the body (joints follow the vertices in the pool)."""
+        index = torch.as_tensor(joints, dtype=torch.long).reshape(-1, 1) + num_vertices
+        return LandmarkRegressor(list(names), index, torch.ones(len(index), 1),
+                                 np.zeros(len(index)))  # fmt: skip
+
+    @staticmethod
     def from_dict(data: dict) -> "LandmarkRegressor":
         return LandmarkRegressor([str(n) for n in data["names"]],
                                  torch.as_tensor(np.asarray(data["index"]), dtype=torch.long),

@@ -33,6 +33,9 @@ class Poser(nn.Module):
         shape_step: with a value, also build a linear shape basis around ``shape`` by finite
             differences of that size (SMPL-X is linear in β: 1.0 is exact; Anny's phenotype is
             smooth: 0.05), so that :meth:`forward` can take a shape offset.
+        expressions: build the expression basis (one backend call per 16 expressions, most of
+            the build time); without it ``n_expr = 0`` and an expression given to
+            :meth:`forward` is ignored (a fit of the pose only).
     """
 
     def __init__(
@@ -41,11 +44,12 @@ class Poser(nn.Module):
         shape: Tensor | None = None,
         top_k: int = 8,
         shape_step: float | None = None,
+        expressions: bool = True,
     ) -> None:
         super().__init__()
         self.body_name = body.name
         self.parents = list(body.parents)
-        j, e = body.num_bones, body.n_expression
+        j, e = body.num_bones, (body.n_expression if expressions else 0)
         dtype = body.skinning_weights.dtype
         with torch.no_grad():
             zero = params_from_rotations(body, torch.zeros(1, j, 3, dtype=dtype),
@@ -102,7 +106,10 @@ class Poser(nn.Module):
         return body_rotations(self._body[0], params)
 
     def params_of(self, rotations: Tensor, transl: Tensor, expression: Tensor) -> BodyParams:
-        """The BodyParams of absolute rotations (B, J, 3), translation (B, 3), expression."""
+        """The BodyParams of absolute rotations (B, J, 3), translation (B, 3), expression
+        (B, n_expr; zero expression when n_expr = 0)."""
+        if expression is not None and not expression.shape[-1]:
+            expression = None
         return params_from_rotations(self._body[0], rotations, transl, expression)
 
     def forward(
@@ -124,7 +131,7 @@ class Poser(nn.Module):
         if shape_offset is not None:
             rest = rest + torch.einsum("s,svc->vc", shape_offset, self.shape_basis[:, sel])
             joints = joints + torch.einsum("s,sjc->jc", shape_offset, self.shape_joint_basis)
-        if expression is not None:  # facial actions also move face bones (Anny: ~1 mm)
+        if expression is not None and len(self.expression_basis):  # face bones move (~1 mm)
             rest = rest + torch.einsum("be,evc->bvc", expression, self.expression_basis[:, sel])
             joints = joints + torch.einsum("be,ejc->bjc", expression, self.expression_joint_basis)
         glob, pos = forward_kinematics(

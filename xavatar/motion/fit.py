@@ -1,18 +1,25 @@
-"""Joint positions → body-model pose by inverse kinematics.
+"""Joint positions → body-model pose by inverse kinematics with the keypoint-fitting stages.
 
 Input npz: ``joints`` (T, J, 3) metres, ``names`` (J,) (SMPL-X / SMPL-H joint names, a BVH
 family's names or Anny bone names), ``fps`` and ``up`` ("y", default, or "z").  Every named
 joint with a slot (:mod:`xavatar.motion.skeletons`) is a target for its body-model joint; the
 others are ignored and body-model joints without a target stay at rest.
 
-The fit optimises, for all frames at once, the local rotations of the mapped bones that have a
-mapped joint below them, and the root translation, on the model's rest skeleton (forward
-kinematics of the joints only, no mesh): Adam on the squared joint error, plus a smoothness term
-on the joints' accelerations and a small pull of the rotations towards rest (twist about a bone
-is not seen in joint positions).  Stage 1 fits the root and the body joints, stage 2 adds the
-fingers and refines everything.
+The fit is the registration's: :class:`xavatar.fitting.fit.Fitter` with the body's joints as
+landmarks (:meth:`~xavatar.fitting.landmarks.LandmarkRegressor.of_joints`) on a
+:class:`~xavatar.fitting.poser.Poser` without expressions, run over windows of consecutive
+frames fitted together (the batch is the window; windows overlap and are cross-faded) with
+the stages of :data:`IK_STAGES`: squared joint error (GMoF with a wide σ, ≈ L2), a temporal
+term over the window (third differences of the joints and of the bones' frame-to-frame
+rotations), and the pose priors (twist about a bone is invisible in joint positions).  Only
+the root and the mapped bones with a mapped joint below them turn; the others (twist bones,
+metacarpals, leaves, bones of absent joints) stay at rest.  The start is analytic: the targets
+smoothed over time as the temporal term would (:func:`smooth_sequence`), then top-down each
+bone turns its rest offsets onto them (Kabsch).
 """
 
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,20 +27,33 @@ import torch
 
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.errors import DataError
+from xavatar.fitting.fit import FitState, Fitter, Stage
+from xavatar.fitting.landmarks import LandmarkRegressor
+from xavatar.fitting.poser import Poser
 from xavatar.motion.kinematics import (
-    forward_kinematics,
     params_from_rotations,
     resample_linear,
     resample_times,
-    rest_joints,
+    to_axis_angle,
     to_matrix,
 )
 from xavatar.motion.skeletons import FINGER_SLOTS, TARGET_BONES, recognise
 
-#: Weights of the fit (per joint, squared metres): smoothness of joint accelerations and the
-#: pull of every rotation towards rest (per rad²).
-SMOOTH_WEIGHT = 1.0
-REST_WEIGHT = 1e-5
+_POSE = ("global", "transl", "body")
+_HANDS = ("left_hand", "right_hand")
+#: The IK stages: body joints first, then all joints with the fingers.  Weights multiply cm²
+#: of joint error and of the joints' and bone ends' jerk (third difference over frames, at
+#: 30 fps; a second-difference penalty pulls the first and last frames of a curved path
+#: towards a straight line: 35 mm at a fast spin, against 5 mm), and rad² for the priors.
+IK_STAGES = (
+    Stage("body", _POSE, 2, landmarks={"body": 1.0}, sigma_cm=20.0, pose_prior=1e-4,
+          temporal=0.35, temporal_rotation=0.3, temporal_order=3),
+    Stage("all", _POSE + _HANDS, 10, landmarks={"body": 1.0, "fingers": 1.0}, sigma_cm=20.0,
+          pose_prior=1e-4, hand_prior=1e-4, temporal=0.35, temporal_rotation=0.3,
+          temporal_order=3),
+)  # fmt: skip
+#: Frames fitted together (one batch), and how many consecutive windows share (cross-faded).
+WINDOW, OVERLAP = 128, 16
 
 
 def _targets(names: list[str], body: BodyModel) -> tuple[list[int], list[int], list[bool], str]:
@@ -59,7 +79,6 @@ def fit_joint_positions(
     data: dict,
     body: BodyModel,
     fps: float | None,
-    iterations: int = 400,
 ) -> tuple[BodyParams, dict]:
     """Fit ``body`` to the joint positions of an npz's arrays ``data`` (see module docstring)."""
     path = Path(path)
@@ -90,7 +109,7 @@ def fit_joint_positions(
         src_fps = fps
     src, tgt, finger, family = _targets(names, body)
     params, info = fit_joints(torch.from_numpy(joints[:, src]).float(), tgt, finger, body,
-                              iterations)  # fmt: skip
+                              fps=src_fps)  # fmt: skip
     info.update({
         "source": f"joint positions, {joints.shape[0]} frames, {len(names)} joints",
         "family": family, "fps": src_fps,
@@ -105,86 +124,147 @@ def fit_joints(
     bones: list[int],
     finger: list[bool],
     body: BodyModel,
-    iterations: int = 150,
-    fk=forward_kinematics,
+    stages: tuple[Stage, ...] = IK_STAGES,
+    window: int = WINDOW,
+    overlap: int = OVERLAP,
+    fps: float = 30.0,
 ) -> tuple[BodyParams, dict]:
-    """target (T, K, 3) positions of body-model joints ``bones`` (K,) → BodyParams and a
-    report (mean error in mm for body and finger joints, jerk of input and output)."""
+    """target (T, K, 3) positions of body-model joints ``bones`` (K,), ``finger`` (K,) which
+    are finger joints → BodyParams (T frames) and a report: mean error in mm of body and finger
+    joints and per joint, jerk of input and output, bones left at rest, per-stage energies.
+
+    The stages' temporal weights are meant for 30 fps and scaled by (fps / 30)^(2k) (k the
+    order of the differences), which keeps the smoothing's cut-off frequency in Hz."""
     t = target.shape[0]
-    rest = rest_joints(body).float()
+    rate = [(fps / 30.0) ** (2 * s.temporal_order) for s in stages]
+    stages = tuple(replace(s, temporal=s.temporal * r, temporal_rotation=s.temporal_rotation * r)
+                   for s, r in zip(stages, rate, strict=True))  # fmt: skip
+    target = target.float()
     parents = body.parents
-    mapped = set(bones)
     has_target_below = set()
     for b in bones:
         p = parents[b]
         while p >= 0:
             has_target_below.add(p)
             p = parents[p]
-    free = sorted(b for b in has_target_below if b in mapped or b == 0)
+    free = sorted(b for b in has_target_below if b in set(bones) or b == 0)
     # bones between mapped joints (twist, metacarpal) carry no rotation of their own
-    free_index = torch.tensor(free)
-    init = _initial_rotations(target.double(), bones, free, rest.double(), parents)
-    aa = init.float().requires_grad_(True)
+    rotating = torch.zeros(body.num_bones, dtype=torch.bool)
+    rotating[free] = True
+    poser = Poser(body, expressions=False)
+    names = [body.bone_names[b] for b in bones]
+    regressor = LandmarkRegressor.of_joints(names, bones, poser.num_vertices)
+    fmask = torch.tensor(finger, dtype=torch.bool)
+    groups = {"body": np.flatnonzero(~fmask.numpy()), "fingers": np.flatnonzero(fmask.numpy())}
+    fitter = Fitter(body, poser, regressor, groups, rotating=rotating)
+
+    rest = poser.rest_joints.double()
+    start = fitter.initial_state(t)
+    # start from the targets smoothed as the stages' temporal term would (without the
+    # skeleton): the stages then only reconcile them with fixed bone lengths, instead of
+    # diffusing the smoothing through a whole window step by step
+    share = torch.where(fmask, fmask.sum(), (~fmask).sum()).double() / len(bones)
+    last = stages[-1] if stages else Stage("none", (), 0)
+    smooth = smooth_sequence(target.double(), last.temporal * share, last.temporal_order)
+    start.rotations[:, free] = _initial_rotations(smooth, bones, free, rest, parents).float()
     hips = [k for k, b in enumerate(bones) if b == 0]
-    start = target[:, hips[0]] - rest[0] if hips else target.mean(1) - rest[bones].mean(0)
-    transl = start.clone().requires_grad_(True)
-    tgt_idx = torch.tensor(bones)
-    w = torch.where(torch.tensor(finger), 1.0, 1.0)
-    eye = torch.eye(3).expand(t, body.num_bones, 3, 3)
+    smooth = smooth.float()
+    root = smooth[:, hips[0]] if hips else smooth.mean(1) - (rest[bones] - rest[0]).mean(0).float()
+    start.transl = root - poser.rest_joints[0]
+    confidence = torch.ones(target.shape[:2])
 
-    def joints_of(aa_, transl_):
-        rot = eye.clone()
-        rot[:, free_index] = to_matrix(aa_)
-        _, pos = fk(rot, rest, parents, rest[0] + transl_)
-        return pos[:, tgt_idx]
-
-    def loss_fn(pos):
-        data = ((pos - target) ** 2).sum(-1) * w
-        loss = data.mean()
-        if t > 2:
-            acc = pos[2:] - 2 * pos[1:-1] + pos[:-2]
-            loss = loss + SMOOTH_WEIGHT * (acc**2).sum(-1).mean()
-        return loss + REST_WEIGHT * (aa**2).sum(-1).mean()
-
-    opt = torch.optim.Adam([aa, transl], lr=0.01)
-    for it in range(iterations):
-        if it == iterations // 2:
-            for g in opt.param_groups:
-                g["lr"] = 0.003
-        opt.zero_grad()
-        pos = joints_of(aa, transl)
-        loss = loss_fn(pos)
-        loss.backward()
-        opt.step()
+    rotations, transl = start.rotations.clone(), start.transl.clone()
+    log: list[dict] = []
+    clock = time.perf_counter()
+    for a, b, ramp in _windows(t, window, overlap):
+        part = FitState(start.rotations[a:b], start.transl[a:b], start.expression[a:b],
+                        start.shape_offset)  # fmt: skip
+        part, entries = fitter.run(part, list(stages), target[a:b], confidence[a:b])
+        # cross-fade from the previous window's result: R = R_prev · exp(w · log(R_prevᵀ R))
+        prev = to_matrix(rotations[a:b])
+        delta = to_axis_angle(prev.transpose(-1, -2) @ to_matrix(part.rotations))
+        rotations[a:b] = to_axis_angle(prev @ to_matrix(ramp[:, None, None] * delta))
+        transl[a:b] += ramp[:, None] * (part.transl - transl[a:b])
+        log += [{**e, "frames": [a, b]} for e in entries]
     with torch.no_grad():
-        pos = joints_of(aa, transl)
+        _, pos = poser(rotations, transl)
+        pos = pos[:, bones]
         err = (pos - target).norm(dim=-1) * 1000
-        fmask = torch.tensor(finger)
-        rot = torch.zeros(t, body.num_bones, 3)
-        rot[:, free_index] = aa
-        params = params_from_rotations(body, rot, transl)
+    params = params_from_rotations(body, rotations, transl)
     report = {
         "mean_joint_error_mm": {
             "body": round(float(err[:, ~fmask].mean()), 2) if (~fmask).any() else 0.0,
             "fingers": round(float(err[:, fmask].mean()), 2) if fmask.any() else 0.0,
         },
-        "jerk_mm_per_frame3": {"input": round(_jerk(target), 3), "output": round(_jerk(pos), 3)},
+        "jerk_mm_per_frame3": {"input": round(jerk(target), 3), "output": round(jerk(pos), 3)},
         "joint_error_mm_per_joint": {
             body.bone_names[b]: round(float(err[:, k].mean()), 2) for k, b in enumerate(bones)
         },  # fmt: skip
         "target_bones_at_rest": [
             body.bone_names[b] for b in range(body.num_bones) if b not in free and b != 0
         ],  # fmt: skip
+        "fit": {
+            "window": window,
+            "overlap": overlap,
+            "seconds": round(time.perf_counter() - clock, 3),
+            "stages": [s.name for s in stages],
+            "energy": [[e["energy_start"], e["energy_end"]] for e in log],
+        },
     }
     return params, report
+
+
+def smooth_sequence(x: torch.Tensor, weight: torch.Tensor | float, order: int = 2) -> torch.Tensor:
+    """argmin_y Σ_t ‖y_t − x_t‖² + w Σ ‖Δᵏ y‖² of a sequence x (T, K, 3), per point with weight
+    w (K,) or one w, Δᵏ the difference of order k = ``order`` over frames: a banded linear
+    solve (I + w DᵀD) y = x."""
+    from math import comb
+
+    from scipy.linalg import solveh_banded
+
+    t, k = x.shape[:2]
+    w = torch.as_tensor(weight, dtype=torch.float64).expand(k).numpy()
+    if t <= order:
+        return x.clone()
+    # DᵀD of the difference operator D ((T − k) rows of binomial coefficients): banded
+    c = np.array([(-1.0) ** (order - i) * comb(order, i) for i in range(order + 1)])
+    band = np.zeros((order + 1, t))  # solveh_banded's upper form: row order − m = diagonal m
+    for p in range(order + 1):
+        for q in range(p, order + 1):
+            band[order - (q - p), q : q + t - order] += c[p] * c[q]
+    out = x.double().numpy().copy()
+    for value in np.unique(w):
+        if value == 0:
+            continue
+        ab = value * band
+        ab[order] += 1.0
+        cols = np.flatnonzero(w == value)
+        rhs = out[:, cols].reshape(t, -1)
+        out[:, cols] = solveh_banded(ab, rhs).reshape(t, len(cols), 3)
+    return torch.from_numpy(out).to(x)
+
+
+def _windows(t: int, size: int, overlap: int) -> list[tuple[int, int, torch.Tensor]]:
+    """Windows (start, stop, ramp (stop − start,)) covering T frames; consecutive windows share
+    at least ``overlap`` frames, over which ``ramp`` rises from 0 to 1 (1 elsewhere)."""
+    if t <= size:
+        return [(0, t, torch.ones(t))]
+    step = size - overlap
+    starts = list(range(0, t - size, step)) + [t - size]
+    out = []
+    for n, a in enumerate(starts):
+        ramp = torch.ones(size)
+        if n > 0:
+            shared = starts[n - 1] + size - a
+            ramp[:shared] = torch.arange(1, shared + 1) / (shared + 1)
+        out.append((a, a + size, ramp))
+    return out
 
 
 def _initial_rotations(target, bones, free, rest, parents) -> torch.Tensor:
     """Top-down initial guess (T, len(free), 3): each free bone turns the rest offsets of its
     nearest targeted joints below it onto their targets (Kabsch; one joint: the smallest
     rotation), given its parent's rotation."""
-    from xavatar.motion.kinematics import to_axis_angle
-
     t = target.shape[0]
     k_of = {b: k for k, b in enumerate(bones)}
     near: dict[int, list[int]] = {b: [] for b in free}
@@ -232,7 +312,7 @@ def _initial_rotations(target, bones, free, rest, parents) -> torch.Tensor:
     return out
 
 
-def _jerk(pos: torch.Tensor) -> float:
+def jerk(pos: torch.Tensor) -> float:
     """Mean magnitude of the third difference of joint positions (mm / frame³)."""
     if pos.shape[0] < 4:
         return 0.0

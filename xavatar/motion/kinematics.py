@@ -8,9 +8,7 @@ root joint sits at ``root`` (T, 3).  A BVH joint's Euler channels are exactly su
 rotations (its rest frames are the world axes).
 """
 
-
 import numpy as np
-import torch
 from torch import Tensor
 
 from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
@@ -54,23 +52,6 @@ def matrix_to_euler(order: str, rotation: np.ndarray) -> np.ndarray:
     flat = rotation.reshape(-1, 3, 3)
     angles = Rotation.from_matrix(flat).as_euler(order.upper(), degrees=True)
     return angles.reshape(*rotation.shape[:-2], 3)
-
-
-def forward_kinematics_loop(
-    rotations: Tensor, rest: Tensor, parents: list[int], root: Tensor
-) -> tuple[Tensor, Tensor]:
-    """:func:`forward_kinematics` one joint at a time (differentiable; the reference of the
-    joint fit's benchmark)."""
-    glob: list[Tensor] = []
-    pos: list[Tensor] = []
-    for j, p in enumerate(parents):
-        if p < 0:
-            glob.append(rotations[:, j])
-            pos.append(root)
-        else:
-            glob.append(glob[p] @ rotations[:, j])
-            pos.append(pos[p] + (glob[p] @ (rest[j] - rest[p]).to(root).unsqueeze(-1))[..., 0])
-    return torch.stack(glob, 1), torch.stack(pos, 1)
 
 
 def forward_kinematics_reference(

@@ -7,8 +7,10 @@ Which kind a file is, is read from its keys:
   ``pose_hand`` (+ ``pose_jaw``, ``pose_eye``) → AMASS / GRAB SMPL-X or SMPL-H (Z up; hands
   absolute).  The source skeleton's rest joints come from the user's SMPL-X files when the
   target is SMPL-X (or ``body_model_dir`` is given), otherwise from :data:`SMPLX_TEMPLATE`, an
-  approximate T-pose of an average adult (the rotations are exact; bone lengths, and so the root
-  height, are approximate).
+  approximate T-pose of an average adult (the rotations are exact, bone lengths approximate).
+  The template's legs are not the subject's, so the scaled hip height would leave the target's
+  feet a few cm above or below the floor: the motion is moved so that the target's lowest sole
+  over the sequence is on AMASS's floor (z = 0; mocap floors are calibrated there).
 * ``joints`` (T, J, 3) + ``names`` (J,) (+ ``fps``, ``up`` "y" | "z") → fitted by inverse
   kinematics (:mod:`xavatar.motion.fit`).
 """
@@ -138,13 +140,14 @@ def _frames(path: Path, arrays: dict[str, np.ndarray]) -> int:
     return t
 
 
-def _z_up_source(names, parents, rest, aa, trans, fps, notes, label) -> SourceMotion:
-    """Z-up axis-angle motion (T, J, 3) with translation → a Y-up :class:`SourceMotion`."""
+def _z_up_source(names, parents, rest, aa, trans, fps, notes, label, floor=None) -> SourceMotion:
+    """Z-up axis-angle motion (T, J, 3) with translation → a Y-up :class:`SourceMotion`
+    (``floor``: see :attr:`SourceMotion.floor`)."""
     rot = to_matrix(torch.from_numpy(aa)).numpy()
     c = Z_UP_TO_Y_UP
     rot[:, 0] = c @ rot[:, 0]
     root = (rest[0] + trans) @ c.T  # the rest skeleton is Y up already
-    return SourceMotion(list(names), list(parents), rest, rot, root, fps, notes, label)
+    return SourceMotion(list(names), list(parents), rest, rot, root, fps, notes, label, floor)
 
 
 def _anny_source(path: Path, data: dict) -> SourceMotion:
@@ -199,7 +202,7 @@ def _amass_source(path: Path, data: dict, body: BodyModel) -> SourceMotion:
         if "pose_eye" in arrays:
             aa[:, 23:25] = arrays["pose_eye"].reshape(t, 2, 3)
         kind = "SMPL-X"
-    notes = []
+    notes, floor = [], None
     if body.name == "smplx":
         from xavatar.body import create_body_model
 
@@ -212,6 +215,8 @@ def _amass_source(path: Path, data: dict, body: BodyModel) -> SourceMotion:
         rest = rest_joints(src).numpy()
     else:
         rest = SMPLX_TEMPLATE.copy()
-        notes.append("source skeleton: xavatar's approximate SMPL-X T-pose (no SMPL-X files)")
+        notes.append("source skeleton: xavatar's approximate SMPL-X T-pose (no SMPL-X files); "
+                     "lowest sole put on the floor z = 0")  # fmt: skip
+        floor = 0.0
     return _z_up_source(SMPLX_JOINTS, SMPLX_PARENTS, rest, aa, trans, _fps(data), notes,
-                        f"AMASS {kind} npz, {t} frames")  # fmt: skip
+                        f"AMASS {kind} npz, {t} frames", floor)  # fmt: skip

@@ -15,6 +15,11 @@ Steps (all frames at once, float64):
 4. **Root path.** The source's hip centre (mean of the two hip joints) is scaled by the ratio of
    the target's leg length (hip → knee → ankle) to the source's, which also converts the
    file's units, and the target's hip centre is put there.
+5. **Floor.** A source whose skeleton is only approximate (AMASS without the SMPL-X files: the
+   bone lengths are a template's, so the scaled hip height does not match the target's legs)
+   names the height of the floor it stands on (:attr:`SourceMotion.floor`); the whole motion
+   is then moved up or down so that the target's soles are on it in the frames it stands in
+   (:func:`floor_level`).
 """
 
 from dataclasses import dataclass, field
@@ -24,6 +29,7 @@ import torch
 
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.errors import DataError
+from xavatar.fitting.poser import Poser
 from xavatar.motion.kinematics import (
     body_rotations,
     forward_kinematics,
@@ -40,7 +46,9 @@ class SourceMotion:
     """A skeleton motion in its own units and axes (T frames, J joints).
 
     names, parents; rest (J, 3) rest joint positions; rotations (T, J, 3, 3) local rotations in
-    rest world axes; root (T, 3) root joint positions; fps; notes for the report.
+    rest world axes; root (T, 3) root joint positions; fps; notes for the report; floor: the
+    height (in our Y-up axes, source units) of the floor the source stands on when its rest
+    skeleton is approximate (None: trust the skeleton).
     """
 
     names: list[str]
@@ -51,6 +59,7 @@ class SourceMotion:
     fps: float
     notes: list[str] = field(default_factory=list)
     source: str = ""
+    floor: float | None = None
 
 
 def _snap(v: np.ndarray) -> np.ndarray:
@@ -242,7 +251,14 @@ def retarget(
     root_t = ratio * hips_s - hip_t
     transl = root_t - rest_tt[0]
 
-    params = params_from_rotations(body, to_axis_angle(local).float(), transl.float())
+    rotations = to_axis_angle(local).float()
+    shift = 0.0
+    if source.floor is not None:  # 5. the soles of the standing frames onto the floor
+        low = sole_heights(body, rotations, transl.float()).min(1).values
+        shift = ratio * source.floor - floor_level(low)
+        transl[:, 1] += shift
+        root_t[:, 1] += shift
+    params = params_from_rotations(body, rotations, transl.float())
     # report: joint errors against the scaled source positions
     pos_t = at_origin + root_t[:, None]
     errors = {}
@@ -260,6 +276,8 @@ def retarget(
         "joint_error_mm": errors,
         "notes": source.notes,
     }
+    if source.floor is not None:
+        report["floor"] = {"height_m": ratio * source.floor, "shift_m": round(shift, 4)}
     report["source_positions"] = ratio * pos_s  # for checks; dropped before writing JSON
     report["target_positions"] = pos_t
     report["pairs"] = mapping.pairs
@@ -291,6 +309,39 @@ def _retarget_reference(source, body, mapping, q, src_of, glob_s, pos_s, rest_s,
         transl[f] = ratio * hip_s - hip_t - rest_t[0]
     aa = to_axis_angle(torch.from_numpy(local)).float()
     return params_from_rotations(body, aa, torch.from_numpy(transl).float()), {"scale": ratio}
+
+
+#: Frames whose lowest sole is within this of the sequence's lowest (m) count as standing.
+STANDING_BAND = 0.03
+
+
+def floor_level(lowest: torch.Tensor) -> float:
+    """The floor height implied by the per-frame lowest sole heights (T,) of a body whose
+    skeleton is approximate: the median over the frames it stands in (those within
+    :data:`STANDING_BAND` of the lowest), so that its per-frame error (a few cm, from bone
+    lengths and rest directions) spreads above and below the floor instead of all above."""
+    standing = lowest[lowest <= lowest.min() + STANDING_BAND]
+    return float(standing.median())
+
+
+def sole_heights(body: BodyModel, rotations: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
+    """Height (Y) of the lowest skin point of each foot (T, 2: left, right) of ``body`` posed by
+    absolute rotations (T, J, 3) and translation (T, 3): the vertices skinned mostly to the
+    ankle bone or below it, posed by :class:`~xavatar.fitting.poser.Poser`."""
+    bones = _target_slots(body)
+    below = {b: {b} for b in range(body.num_bones)}
+    for j in range(body.num_bones - 1, 0, -1):  # parents come first: gather bottom-up
+        below[body.parents[j]] |= below[j]
+    owner = body.skinning_weights.argmax(1)
+    feet = []
+    for side in ("left", "right"):
+        mine = torch.tensor(sorted(below[bones[f"{side}_ankle"]]))
+        feet.append(torch.nonzero(torch.isin(owner, mine)).flatten())
+    poser = Poser(body, expressions=False)
+    with torch.no_grad():
+        v, _ = poser(rotations, transl, vertices=torch.cat(feet))
+    left = v[:, : len(feet[0]), 1].min(1).values
+    return torch.stack([left, v[:, len(feet[0]) :, 1].min(1).values], 1)
 
 
 def _own_slots(body: BodyModel, bone_slots: dict[str, int]) -> dict[str, int]:
