@@ -67,3 +67,29 @@ def test_baseline_cli(tiny_subject, tmp_path, capsys):
     assert main(["baseline", "snarf", "--data", str(tmp_path / "nope"), "--out",
                  str(tmp_path / "s")]) == 2  # fmt: skip
     assert "xavatar: error:" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_tiny_rgbd_demo_end_to_end(tmp_path, anny_body):
+    """demo --rgbd: X-Avatar and PINA learn from the renders and are measured on the scans,
+    in the layout of seed Tab. 9, with the RGB-D orderings checked."""
+    out = tmp_path / "demo"
+    settings = DemoSettings(
+        SynthConfig(train_takes=1, test_takes=1, frames=3, test_frames=2, atlas_size=128,
+                    rgbd=True, image_scale=0.3),
+        steps=3, resolution=64, samples=1000, renders=1, rgbd=True,
+        overrides={"train.points_per_frame": 300, "train.val_points": 200,
+                   "train.normal_points": 20, "train.color_points": 60,
+                   "train.eikonal_points": 100, "train.free_points": 100},
+    )  # fmt: skip
+    r = run_demo(out, settings)
+    text = (out / "report.md").read_text()
+    assert "(layout of X-Avatar Tab. 9)" in text
+    assert set(r["means"]) == {"PINA", "X-Avatar"}
+    for key in ("snarf", "xavatar"):
+        record = json.loads((out / "runs" / key / "config.json").read_text())
+        assert record["mode"] == "rgbd" and record["config"]["model"]["geometry"] == "sdf"
+        assert (out / "metrics" / f"{key}.json").exists()
+    assert {c["claim"] for c in r["claims"]} == {"X-Avatar beats PINA on All CD",
+                                                  "X-Avatar beats PINA on Hands CD"}  # fmt: skip
+    assert r["timings"]["PINA"]["val_surface_mm"] > 0

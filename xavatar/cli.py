@@ -383,9 +383,9 @@ def _fit_command(method_name: str, argv: list[str], prog: str) -> None:
     pre.add_argument("--out")
     known, _ = pre.parse_known_args(argv)
     if hasattr(method, "rgbd_presets"):  # a neural method: --mode picks the preset set
-        if known.mode not in ("scan", "rgbd"):
-            raise XAvatarError(f"unknown --mode {known.mode!r}; choose scan or rgbd")
-        default = method.default_args(known.preset, known.mode)
+        # an unknown --mode gets the scan defaults here and tyro's "invalid choice" below
+        mode = known.mode if known.mode in ("scan", "rgbd") else "scan"
+        default = method.default_args(known.preset, mode)
     else:
         default = method.default_args(known.preset)
     if known.resume and any(a == "--preset" or a.startswith("--preset=") for a in argv):

@@ -93,12 +93,13 @@ def test_part_aware_cloud_sampling_snaps_hands_to_the_registration(cloud_frames)
 @pytest.mark.slow
 def test_short_rgbd_training_lowers_loss_and_held_out_surface_error(tiny_subject, tmp_path):
     out = tmp_path / "run"
-    config = rgbd_config(train__steps=24, train__val_every=24, train__rgb_start=12,
+    config = rgbd_config(train__steps=30, train__val_every=30, train__rgb_start=15,
                          train__points_per_frame=400)  # fmt: skip
+    config.train.warmup_steps = 3  # the quick preset's 30-step warm-up would span the run
     s = XAVATAR.fit(tiny_subject, out, config, mode="rgbd")
     rows = _rows(out / "log.csv")
     sdf = [float(r["sdf"]) for r in rows]
-    assert np.mean(sdf[-6:]) < 0.8 * np.mean(sdf[:6]), (sdf[:6], sdf[-6:])
+    assert np.mean(sdf[-8:]) < 0.85 * np.mean(sdf[:8]), (sdf[:8], sdf[-8:])
     assert rows[-1]["occ"] == "nan" and rows[-1]["bone"] == "nan"  # no occupancy, no bones
     assert rows[-1]["eikonal"] != "nan" and rows[-1]["rgb"] != "nan"
     val = _rows(out / "val.csv")

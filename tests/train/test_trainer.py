@@ -139,7 +139,7 @@ def test_bad_arguments_are_one_line_errors(tiny_subject, tmp_path, capsys):
         ),
         (
             ["--data", str(tiny_subject), "--out", str(tmp_path / "r4"), "--mode", "depth"],
-            "unknown --mode",
+            "invalid choice 'depth'",
         ),
         (
             ["--data", str(tiny_subject), "--out", str(tmp_path / "r5"), "--resume"],

@@ -21,6 +21,15 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
+def run_label(record: RunRecord) -> str:
+    """How reports name a run's method: its display name, or in RGB-D mode its RGB-D one
+    (SNARF → PINA)."""
+    method = get_method(record.method)
+    if record.mode == "rgbd":
+        return getattr(method, "rgbd_display_name", method.display_name)
+    return method.display_name
+
+
 def load_run(run: str | Path, device: str = "cpu") -> tuple[Animatable, RunRecord]:
     """Any run folder (of any registered method) → its animatable model and record."""
     record = read_run_record(run)
@@ -35,5 +44,6 @@ __all__ = [
     "PosedMesh",
     "get_method",
     "load_run",
+    "run_label",
     "set_fields",
 ]

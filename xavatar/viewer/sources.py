@@ -12,7 +12,7 @@ import torch
 from xavatar.animate.animator import load_motion
 from xavatar.body.base import BodyParams
 from xavatar.errors import XAvatarError
-from xavatar.methods import METHODS, Animatable, get_method, load_run
+from xavatar.methods import METHODS, Animatable, load_run, run_label
 from xavatar.run import RunRecord
 
 _FRAME_RE = re.compile(r"mesh-f(\d+)")
@@ -93,7 +93,7 @@ def load_entries(
     entries = []
     for run in runs:
         model, record = load_run(run, device)
-        label = get_method(record.method).display_name
+        label = run_label(record)
         entries.append(Entry(label, run, model, record))
     shapes = {tuple(sorted(e.model.body.param_shapes.items())) for e in entries}
     if len(shapes) > 1:
