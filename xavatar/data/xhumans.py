@@ -592,11 +592,11 @@ def rgbd_point_cloud(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray, np
     shipped = take.point_cloud_ply(frame)
     if _is_fresh(shipped, sources) and (cloud := _read_point_ply(shipped)) is not None:
         return cloud
-    _check_rgbd_sources(take, frame)  # before the cache: stale views must not be reused
+    cameras = _check_rgbd_sources(take, frame)  # before the cache: stale views are not reused
     cache = point_cloud_cache(take, frame)
     if cache != shipped and cache.is_file() and (cloud := _read_point_ply(cache)) is not None:
         return cloud
-    depth, cam = rgbd_view(take, frame)
+    depth, cam = rgbd_view(take, frame, cameras)
     color = read_color(take.color_image(frame))
     if color.shape[:2] != depth.shape:
         raise DataError(f"{take.color_image(frame)}: image {color.shape[:2]} ≠ depth {depth.shape}")
@@ -622,16 +622,17 @@ def _check_rgbd_sources(take: Take, frame: int) -> tuple[np.ndarray, np.ndarray]
     return k, ext
 
 
-def rgbd_view(take: Take, frame: int):
+def rgbd_view(take: Take, frame: int, cameras: tuple[np.ndarray, np.ndarray] | None = None):
     """``frame``'s depth image (H, W) float32 metres and its :class:`~xavatar.render.camera.Camera`;
     a DataError for missing files, a camera count that does not match the take's frames, or a
-    depth image without any valid pixel."""
-    from xavatar.render.backproject import MAX_DEPTH
+    depth image without any valid pixel.  ``cameras``: the take's (K, extrinsics) when already
+    checked by the caller (:func:`_check_rgbd_sources`)."""
+    from xavatar.render.backproject import MAX_DEPTH, valid_depth
     from xavatar.render.camera import Camera
 
-    k, ext = _check_rgbd_sources(take, frame)
+    k, ext = cameras if cameras is not None else _check_rgbd_sources(take, frame)
     depth = read_depth(take.depth_image(frame))
-    if not (np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH)).any():
+    if not valid_depth(depth).any():
         raise DataError(
             f"{take.depth_image(frame)}: all depth values are invalid (0, NaN, inf or "
             f"> {MAX_DEPTH:g} m); depth must be float metres or uint16 millimetres"

@@ -29,6 +29,12 @@ INVALID_LOGIT = -100.0
 SDF_SCALE = PRIOR_SLOPE
 
 
+def sdf_from_score(score: Tensor) -> Tensor:
+    """An SDF avatar's signed distance (m) from its score (e.g. :meth:`XAvatar.query`'s
+    logits), any shape."""
+    return score / -SDF_SCALE
+
+
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
     """Voxel-grid boxes: the canonical body bbox, then both hands and the head."""
     body_res = cfg.prior_body_res if prior else cfg.voxel_body_res
@@ -119,7 +125,7 @@ class XAvatar(nn.Module):
         avatar only (an occupancy logit has no metric meaning)."""
         if self.geometry != "sdf":
             raise ValueError("canonical_sdf needs an SDF avatar (model.geometry = 'sdf')")
-        return self.canonical_occupancy(xc, cond) / -SDF_SCALE
+        return sdf_from_score(self.canonical_occupancy(xc, cond))
 
     def _score(self, out: Tensor, xc: Tensor) -> Tensor:
         """The geometry network's raw output (…) → the inside-positive score (…).  With the

@@ -16,6 +16,20 @@ DEPTH_JUMP = 0.05
 _CHUNK = 65536
 
 
+def valid_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels holding a depth (finite, in (0, MAX_DEPTH] metres)."""
+    return np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH)
+
+
+def pixels_to_world(camera: Camera, xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of pixel columns xs (N,), rows ys (N,) (integer pixel indices; the
+    ray goes through the pixel centre) at camera-space depths z (N,) metres."""
+    pix = np.stack([xs + 0.5, ys + 0.5, np.ones(len(xs))], -1)
+    cam = (pix @ np.linalg.inv(camera.intrinsic).T) * np.asarray(z, np.float64)[:, None]
+    r, t = camera.extrinsic[:3, :3], camera.extrinsic[:3, 3]
+    return (cam - t) @ r  # camera → world: Rᵀ (x − t)
+
+
 def estimate_normals(
     points: np.ndarray, viewpoint: np.ndarray, k: int = 30, radius: float = 0.1
 ) -> np.ndarray:
@@ -67,8 +81,7 @@ def backproject(
     real sensors put "flying pixels" there).  Normals come from :func:`estimate_normals` on the
     kept points, as real RGB-D input has no mesh to take them from.
     """
-    h, w = depth.shape
-    valid = np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH)
+    valid = valid_depth(depth)
     z = np.where(valid, depth, 0).astype(np.float64)
     keep = np.zeros_like(valid)
     keep[1:-1, 1:-1] = (
@@ -78,10 +91,7 @@ def backproject(
         np.abs(z[2:, 1:-1] - z[:-2, 1:-1]) <= DEPTH_JUMP
     )
     ys, xs = np.nonzero(keep)
-    pix = np.stack([xs + 0.5, ys + 0.5, np.ones(len(xs))], -1)
-    cam = (pix @ np.linalg.inv(camera.intrinsic).T) * z[ys, xs][:, None]  # (N, 3) camera frame
-    r, t = camera.extrinsic[:3, :3], camera.extrinsic[:3, 3]
-    points = (cam - t) @ r  # camera → world: Rᵀ (x − t)
+    points = pixels_to_world(camera, xs, ys, z[ys, xs])
     normals = estimate_normals(points, camera.center)
     if color is None:
         colors = np.full((len(points), 3), 255, np.uint8)
@@ -107,11 +117,9 @@ def free_space_points(
     ± ``depth_pad``.  Empty if the image has no valid depth."""
     from scipy.ndimage import binary_dilation
 
-    h, w = depth.shape
-    valid = np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH)
+    valid = valid_depth(depth)
     if not valid.any() or count <= 0:
         return np.zeros((0, 3))
-    kinv = np.linalg.inv(camera.intrinsic)
     ys, xs = np.nonzero(valid)
     pick = rng.integers(0, len(ys), count // 2)
     z_front = depth[ys[pick], xs[pick]] - rng.uniform(*front, len(pick))
@@ -126,10 +134,6 @@ def free_space_points(
         lo, hi = depth[valid].min() - depth_pad, depth[valid].max() + depth_pad
         pick = rng.integers(0, len(bys), count - count // 2)
         pixels.append((bxs[pick], bys[pick], rng.uniform(max(lo, 1e-3), hi, len(pick))))
-    px = np.concatenate([p[0] for p in pixels]) + 0.5
-    py = np.concatenate([p[1] for p in pixels]) + 0.5
-    z = np.concatenate([p[2] for p in pixels])
+    px, py, z = (np.concatenate([p[j] for p in pixels]) for j in range(3))
     keep = z > 1e-3
-    cam = np.stack([px, py, np.ones_like(px)], -1)[keep] @ kinv.T * z[keep, None]
-    r, t = camera.extrinsic[:3, :3], camera.extrinsic[:3, 3]
-    return (cam - t) @ r
+    return pixels_to_world(camera, px[keep], py[keep], z[keep])

@@ -9,6 +9,7 @@ registration vertex.
 
 import logging
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -46,37 +47,51 @@ class Frame:
     params: BodyParams | None = None  # the registration (1 frame, translation-free)
 
 
-def _take_poses(take: Take, body: BodyModel):
-    """A take's registration, translation-free: (transl (T, 3), params, body output, cond)."""
-    params = read_take_params(take, body)
-    transl = params.transl.clone()
-    params = replace(params, transl=torch.zeros_like(transl))
-    with torch.no_grad():
-        out = body(params)
-        cond = body.condition(params)
-    return transl, params, out, cond
+class _Registered(NamedTuple):
+    """One frame's translation-free registration, as both loaders need it."""
+
+    take: Take
+    frame: int
+    transl: np.ndarray  # (3,) removed from the frame's observations
+    cond: Tensor  # (C,)
+    tfs: Tensor  # (J, 4, 4)
+    params: BodyParams
+    mesh: trimesh.Trimesh  # the posed registration
+    tree: cKDTree  # over its vertices (part labels of observations, distances)
+
+
+def _registered_frames(subject: Subject, split: str, body: BodyModel, every: int):
+    """Every ``every``-th frame of each ``split`` take with its registration moved to the
+    translation-free frame (transl = 0 in the pose), as the official code does."""
+    faces = body.faces.numpy()
+    for take in subject.all_takes(split):
+        params = read_take_params(take, body)
+        transl = params.transl.clone()
+        params = replace(params, transl=torch.zeros_like(transl))
+        with torch.no_grad():
+            out = body(params)
+            cond = body.condition(params)
+        for i, f in enumerate(take.frames):
+            if i % every:
+                continue
+            reg_v = out.vertices[i].numpy()
+            yield _Registered(take, f, transl[i].numpy(), cond[i], out.bone_transforms[i],
+                              params[i], trimesh.Trimesh(reg_v, faces, process=False),
+                              cKDTree(reg_v))  # fmt: skip
 
 
 def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -> list[Frame]:
     frames = []
-    faces = body.faces.numpy()
     labels = body.part_labels.numpy()
-    for take in subject.all_takes(split):
-        transl, params, out, cond = _take_poses(take, body)
-        for i, f in enumerate(take.frames):
-            if i % every:
-                continue
-            scan = read_scan_pkl(take.mesh_file(f))
-            v = scan.vertices - transl[i].numpy()
-            baked = take.scan_colors(f, scan)
-            colors = np.full((len(v), 3), 0.5) if baked is None else baked / 255.0
-            reg_v = out.vertices[i].numpy()
-            _, nearest = cKDTree(reg_v).query(v)
-            mesh = trimesh.Trimesh(v, scan.faces, process=False)
-            frames.append(Frame(take.name, f, cond[i], out.bone_transforms[i], mesh,
-                                labels[nearest], colors.astype(np.float32),
-                                trimesh.Trimesh(reg_v, faces, process=False), labels,
-                                params[i]))  # fmt: skip
+    for r in _registered_frames(subject, split, body, every):
+        scan = read_scan_pkl(r.take.mesh_file(r.frame))
+        v = scan.vertices - r.transl
+        baked = r.take.scan_colors(r.frame, scan)
+        colors = np.full((len(v), 3), 0.5) if baked is None else baked / 255.0
+        _, nearest = r.tree.query(v)
+        mesh = trimesh.Trimesh(v, scan.faces, process=False)
+        frames.append(Frame(r.take.name, r.frame, r.cond, r.tfs, mesh, labels[nearest],
+                            colors.astype(np.float32), r.mesh, labels, r.params))  # fmt: skip
     if not frames:
         raise DataError(f"{subject.root}: no {split} frames")
     return frames
@@ -235,37 +250,30 @@ def load_cloud_frames(subject: Subject, split: str, body: BodyModel, every: int 
     from xavatar.render.backproject import free_space_points
 
     frames = []
-    faces = body.faces.numpy()
     labels = body.part_labels.numpy()
-    for take in subject.all_takes(split):
-        transl, params, out, cond = _take_poses(take, body)
-        for i, f in enumerate(take.frames):
-            if i % every:
-                continue
-            points, colors, normals = rgbd_point_cloud(take, f)
-            points = points - transl[i].numpy()
-            reg_v = out.vertices[i].numpy()
-            dist, nearest = cKDTree(reg_v).query(points)
-            keep = dist <= max_distance
-            if keep.sum() < MIN_CLOUD_POINTS:
-                raise DataError(
-                    f"{take.path} frame {f}: {int(keep.sum())} of {len(points)} depth points lie "
-                    f"within {max_distance} m of the registration (is the depth in metres and "
-                    "the camera that of this frame?)"
-                )
-            free = None
-            if free_space:
-                depth, cam = rgbd_view(take, f)
-                rng = np.random.default_rng([seed, len(frames)])
-                free = free_space_points(depth, cam, FREE_POOL, rng) - transl[i].numpy()
-                near = cKDTree(reg_v).query(free, distance_upper_bound=FREE_REACH)[0]
-                free = free[np.isfinite(near)].astype(np.float32)
-            frames.append(CloudFrame(
-                take.name, f, cond[i], out.bone_transforms[i], points[keep].astype(np.float32),
-                normals[keep].astype(np.float32), (colors[keep] / 255.0).astype(np.float32),
-                labels[nearest[keep]], trimesh.Trimesh(reg_v, faces, process=False), labels,
-                nearest[keep], params[i], free,
-            ))  # fmt: skip
+    for r in _registered_frames(subject, split, body, every):
+        points, colors, normals = rgbd_point_cloud(r.take, r.frame)
+        points = points - r.transl
+        dist, nearest = r.tree.query(points)
+        keep = dist <= max_distance
+        if keep.sum() < MIN_CLOUD_POINTS:
+            raise DataError(
+                f"{r.take.path} frame {r.frame}: {int(keep.sum())} of {len(points)} depth points "
+                f"lie within {max_distance} m of the registration (is the depth in metres and "
+                "the camera that of this frame?)"
+            )
+        free = None
+        if free_space:
+            depth, cam = rgbd_view(r.take, r.frame)
+            rng = np.random.default_rng([seed, len(frames)])
+            free = free_space_points(depth, cam, FREE_POOL, rng) - r.transl
+            near = r.tree.query(free, distance_upper_bound=FREE_REACH)[0]
+            free = free[np.isfinite(near)].astype(np.float32)
+        frames.append(CloudFrame(
+            r.take.name, r.frame, r.cond, r.tfs, points[keep].astype(np.float32),
+            normals[keep].astype(np.float32), (colors[keep] / 255.0).astype(np.float32),
+            labels[nearest[keep]], r.mesh, labels, nearest[keep], r.params, free,
+        ))  # fmt: skip
     if not frames:
         raise DataError(f"{subject.root}: no {split} frames")
     return frames

@@ -35,7 +35,7 @@ from xavatar.body.parts import PartLabel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
-from xavatar.model.avatar import SDF_SCALE, XAvatar
+from xavatar.model.avatar import XAvatar, sdf_from_score
 from xavatar.progress import Progress
 from xavatar.run import (
     BodySpec,
@@ -116,7 +116,7 @@ class TrainStep(nn.Module):
                 body = torch.full((batch.free.shape[1],), int(PartLabel.BODY), device=labels.device)
                 labels = torch.cat([labels, body.to(labels.dtype)])
         out = a.query(points, cond, tfs, labels, differentiable=True)
-        sdf = out["logits"] / -SDF_SCALE
+        sdf = sdf_from_score(out["logits"])
         ok = out["converged"][:, :n] & (batch.weights > 0)
         terms = {"sdf": L.sdf_surface_loss(sdf[:, :n], ok)}
         if batch.free is not None:
@@ -194,7 +194,7 @@ def surface_error_mm(avatar: XAvatar, frames: list[CloudFrame], points: int, rng
         x = torch.from_numpy(f.points[idx])[None].to(device)
         with torch.no_grad():
             out = avatar.query(x, f.cond[None].to(device), f.tfs[None].to(device), None)
-        total += float((out["logits"][0] / -SDF_SCALE).abs().sum()) * 1000
+        total += float(sdf_from_score(out["logits"][0]).abs().sum()) * 1000
         count += points
     return total / count
 
