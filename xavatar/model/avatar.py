@@ -176,6 +176,7 @@ class XAvatar(nn.Module):
         tfs: Tensor,
         labels: Tensor | None = None,
         differentiable: bool = False,
+        starts: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Occupancy of deformed points.
 
@@ -184,41 +185,48 @@ class XAvatar(nn.Module):
         max-pooled over its init bones — for an SDF avatar the min-pooling of the SDF
         (non-converged candidates count as logit −100); with
         ``differentiable`` the chosen root gets implicit-differentiation gradients.
+        ``starts`` (B, N, 3), optional: one canonical start per point (non-finite: none, e.g.
+        :meth:`ForwardDeformer.starts_from_weights` of the registration); a point searches
+        from it alone, and from its init bones only where that does not converge in some frame.
         Returns logits (B, N) (the score: occupancy logit, or −SDF_SCALE · sdf), xc (B, N, 3),
         converged (B, N) bool.
         """
         b, n, _ = xd.shape
-        groups: dict[str, Tensor] = {}
-        if labels is None:
-            groups["full"] = torch.arange(n, device=xd.device)
-        else:
-            for lab in torch.unique(labels).tolist():
-                g = GROUP_OF_PART[PartLabel(lab)]
-                idx = (labels == lab).nonzero().squeeze(-1)
-                groups[g] = torch.cat([groups[g], idx]) if g in groups else idx
-        logits = xd.new_empty(b, n)
-        xc = xd.new_empty(b, n, 3)
-        ok = torch.empty(b, n, dtype=torch.bool, device=xd.device)
-        for group, idx in groups.items():
+        xc = xd.new_zeros(b, n, 3)
+        ok = torch.zeros(b, n, dtype=torch.bool, device=xd.device)
+        todo = torch.arange(n, device=xd.device)
+        if starts is not None:
+            cand, conv, _ = self.deformer.search_from(xd, tfs, starts[:, :, None])
+            xc, ok = cand[:, :, 0], conv[:, :, 0]
+            todo = (~ok).any(0).nonzero().squeeze(-1)
+        for group, idx in self._init_groups(todo, labels).items():
             cand, conv, res = self.deformer.search(xd[:, idx], tfs, self.bones(group))
             with torch.no_grad():
                 occ = self.canonical_occupancy(cand, cond)  # (B, n, I)
                 occ = torch.where(conv, occ, torch.full_like(occ, INVALID_LOGIT))
                 # no converged candidate: fall back to the smallest residual
                 best = torch.where(conv.any(-1), occ.argmax(-1), res.argmin(-1))
-            chosen = torch.gather(cand, 2, best[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
-            good = conv.any(-1)
-            if differentiable:
-                chosen = self.deformer.implicit_correction(chosen, tfs)
-                value = self.canonical_occupancy(chosen, cond)
-            else:
-                with torch.no_grad():
-                    value = self.canonical_occupancy(chosen, cond)
-            value = torch.where(good, value, torch.full_like(value, INVALID_LOGIT))
-            if differentiable:  # keep the graph: assemble out of place
-                logits = logits.index_copy(1, idx, value)
-                xc = xc.index_copy(1, idx, chosen)
-            else:
-                logits[:, idx], xc[:, idx] = value, chosen
-            ok[:, idx] = good
-        return {"logits": logits, "xc": xc, "converged": ok}
+            xc[:, idx] = torch.gather(cand, 2, best[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
+            ok[:, idx] = conv.any(-1)
+        if differentiable:
+            xc = self.deformer.implicit_correction(xc, tfs)
+            value = self.canonical_occupancy(xc, cond)
+        else:
+            with torch.no_grad():
+                value = self.canonical_occupancy(xc, cond)
+        value = torch.where(ok, value, torch.full_like(value, INVALID_LOGIT))
+        return {"logits": value, "xc": xc, "converged": ok}
+
+    @staticmethod
+    def _init_groups(points: Tensor, labels: Tensor | None) -> dict[str, Tensor]:
+        """Bone group → indices among ``points`` (P,) of the points it initialises: each part's
+        group, or every point from "full" without labels."""
+        if labels is None:
+            return {"full": points} if points.numel() else {}
+        groups: dict[str, Tensor] = {}
+        sub = labels[points]
+        for lab in torch.unique(sub).tolist():
+            g = GROUP_OF_PART[PartLabel(lab)]
+            idx = points[sub == lab]
+            groups[g] = torch.cat([groups[g], idx]) if g in groups else idx
+        return groups

@@ -49,19 +49,36 @@ class ForwardDeformer(nn.Module):
 
     @torch.no_grad()
     def search(self, xd: Tensor, tfs: Tensor, bones: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Canonical candidates for deformed points.
+        """Canonical candidates for deformed points, one per init bone (SNARF).
 
         xd (B, N, 3), tfs (B, J, 4, 4), bones (I,) init bone indices →
         xc (B, N, I, 3), converged (B, N, I) bool, residual (B, N, I).
         Each candidate starts at B_i⁻¹ x_d (rigid inverse of init bone i).
         """
-        b, n, _ = xd.shape
-        i = bones.numel()
         inv = torch.linalg.inv(tfs[:, bones])  # (B, I, 4, 4)
         x0 = (inv[:, None, :, :3, :3] @ xd[:, :, None, :, None]).squeeze(-1) + inv[
             :, None, :, :3, 3
         ]
-        x0 = x0.reshape(-1, 3)
+        return self.search_from(xd, tfs, x0)
+
+    @staticmethod
+    def starts_from_weights(xd: Tensor, tfs: Tensor, weights: Tensor) -> Tensor:
+        """Search starts (B, N, 3) from given skinning weights (B, N, J) at deformed points
+        xd (B, N, 3): the inverse of the blended transform, (Σ_j w_j B_j)⁻¹ x_d — e.g. with the
+        body model's weights of each point's nearest registration vertex, a start that is
+        already at the root for points on an unclothed body."""
+        blended = lbs.blend_rows(weights, tfs)  # (B, N, 3, 4)
+        rot_inv = torch.linalg.inv(blended[..., :3])
+        return (rot_inv @ (xd - blended[..., 3]).unsqueeze(-1)).squeeze(-1)
+
+    @torch.no_grad()
+    def search_from(self, xd: Tensor, tfs: Tensor, x0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Broyden from given starts: xd (B, N, 3), tfs (B, J, 4, 4), starts x0 (B, N, I, 3) →
+        xc (B, N, I, 3), converged (B, N, I) bool, residual (B, N, I).  A non-finite start
+        counts as not converged (residual inf)."""
+        b, n, i, _ = x0.shape
+        finite = torch.isfinite(x0).all(-1).reshape(-1)
+        x0 = torch.where(finite[:, None], x0.reshape(-1, 3), torch.zeros_like(x0.reshape(-1, 3)))
         target = xd[:, :, None, :].expand(b, n, i, 3).reshape(-1, 3)
         batch = torch.arange(b, device=xd.device).repeat_interleave(n * i)
         out_x = torch.empty_like(x0)
@@ -87,6 +104,8 @@ class ForwardDeformer(nn.Module):
             j_inv = torch.linalg.inv(m0[:, :, :3])
             res = broyden(residual, xs, j_inv, self.max_steps, self.tolerance, self.divergence)
             out_x[sl], out_ok[sl], out_res[sl] = res.x, res.converged, res.residual
+        out_ok &= finite
+        out_res = torch.where(finite, out_res, torch.full_like(out_res, float("inf")))
         return out_x.view(b, n, i, 3), out_ok.view(b, n, i), out_res.view(b, n, i)
 
     def jacobian(self, xc: Tensor, tfs: Tensor, create_graph: bool = True) -> tuple[Tensor, Tensor]:

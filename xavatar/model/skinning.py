@@ -133,7 +133,11 @@ class VoxelGrids(nn.Module):
 
     def __init__(self, boxes) -> None:
         super().__init__()
+        #: False: every lookup runs the reference eight-corner sum (benchmarks compare the two)
+        self.fused = True
         self.res = [tuple(int(r) for r in res) for _, _, res in boxes]
+        self._corners = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1)
+                                      for dx in (0, 1)])  # fmt: skip
         self.register_buffer(
             "box_min", torch.stack([torch.as_tensor(b[0], dtype=torch.float32) for b in boxes])
         )
@@ -150,30 +154,48 @@ class VoxelGrids(nn.Module):
         return self.box_min[k] + u * (self.box_max[k] - self.box_min[k])
 
     def _interp(self, k: int, values: Tensor, x: Tensor) -> Tensor:
+        """Trilinear lookup as an explicit sum over the eight corners (one gather of all of
+        them, so that autograd builds one dense gradient of ``values``, not eight)."""
         d, h, w = self.res[k]
         size = torch.tensor([w, h, d], device=x.device, dtype=x.dtype)
         u = (x - self.box_min[k]) / (self.box_max[k] - self.box_min[k]) * (size - 1)
         u = torch.minimum(torch.maximum(u, torch.zeros_like(u)), size - 1)
         i0 = torch.minimum(u.floor(), size - 2).long()
         f = u - i0
-        out = 0
-        for dz in (0, 1):
-            for dy in (0, 1):
-                for dx in (0, 1):
-                    idx = ((i0[:, 2] + dz) * h + (i0[:, 1] + dy)) * w + (i0[:, 0] + dx)
-                    wt = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                          * (f[:, 2] if dz else 1 - f[:, 2]))  # fmt: skip
-                    out = out + values[idx] * wt[:, None]
-        return out
+        corner = self._corners.to(x.device)  # (8, 3) offsets (dx, dy, dz)
+        ic = i0[:, None, :] + corner  # (N, 8, 3)
+        idx = (ic[..., 2] * h + ic[..., 1]) * w + ic[..., 0]
+        wt = torch.where(corner.bool(), f[:, None, :], 1 - f[:, None, :]).prod(-1)  # (N, 8)
+        gathered = values[idx.reshape(-1)].view(x.shape[0], 8, -1)
+        return (gathered * wt[..., None]).sum(1)
 
-    def interpolate(self, values: list[Tensor], x: Tensor) -> Tensor:
-        """values[k] (V_k, C), points x (N, 3) → (N, C)."""
-        out = self._interp(0, values[0], x)
+    def _sample(self, k: int, values: Tensor, x: Tensor) -> Tensor:
+        """:meth:`_interp` as one fused ``grid_sample`` kernel (the same trilinear, border-clamped
+        values; ~2.5× faster on CPU) — first-order autograd only, so :meth:`interpolate` uses it
+        where no gradient is taken."""
+        if x.shape[0] == 0:
+            return values.new_zeros(0, values.shape[-1])
+        d, h, w = self.res[k]
+        c = values.shape[-1]
+        volume = values.T.reshape(1, c, d, h, w)
+        g = (x - self.box_min[k]) / (self.box_max[k] - self.box_min[k]) * 2 - 1
+        out = F.grid_sample(volume, g.view(1, 1, 1, -1, 3), mode="bilinear",
+                            padding_mode="border", align_corners=True)  # fmt: skip
+        return out.view(c, -1).T
+
+    def interpolate(self, values: list[Tensor], x: Tensor, reference: bool = False) -> Tensor:
+        """values[k] (V_k, C), points x (N, 3) → (N, C).  Without autograd (no grad mode, or
+        neither input needs a gradient) the lookups run as ``grid_sample``; with it, or with
+        ``reference``, as the explicit eight-corner sum (differentiable to any order: the
+        training losses take gradients of gradients through it)."""
+        grad = torch.is_grad_enabled() and (x.requires_grad or any(v.requires_grad for v in values))
+        lookup = self._interp if grad or reference or not self.fused else self._sample
+        out = lookup(0, values[0], x)
         for k in range(1, len(values)):
             inside = ((x >= self.box_min[k]) & (x <= self.box_max[k])).all(-1)
             if inside.any():
                 idx = inside.nonzero().squeeze(-1)
-                out = out.index_copy(0, idx, self._interp(k, values[k], x[idx]))
+                out = out.index_copy(0, idx, lookup(k, values[k], x[idx]))
         return out
 
 
@@ -207,7 +229,11 @@ class VoxelSkinningField(nn.Module):
         hit = self._cache.get(grad)
         if hit is not None and hit[0] == key:
             return hit[1]
-        w = [self.softmax(p * SOFT_BLEND) for p in self.logits]
+        other = self._cache.get(True)
+        if not grad and other is not None and other[0] == key:
+            w = [t.detach() for t in other[1]]  # a training step's weights, without the graph
+        else:
+            w = [self.softmax(p * SOFT_BLEND) for p in self.logits]
         self._cache[grad] = (key, w)
         return w
 

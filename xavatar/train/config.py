@@ -80,6 +80,11 @@ class TrainConfig:
     background (floor, walls, other people) and dropped."""
     part_aware: bool = True
     """Part-aware sampling and initialisation (False: SNARF-style, all points use "full")."""
+    registration_starts: bool = False
+    """Each training point's correspondence search starts from one candidate, the inverse
+    skinning of its nearest registration vertex (the body model's weights there), and uses the
+    init-bone set only where that does not converge (our speed design: ~1 candidate per point
+    instead of 5–53).  False: every point searches from its init bones (X-Avatar, SNARF)."""
     rig: Rig = "full"
     """Skinning supervision: "full" (the body model's weights and joints, fingers and face
     included: X-Avatar) or "body_only" (hands and face rigid, no finger/jaw/eye joint targets:

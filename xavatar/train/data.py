@@ -45,6 +45,7 @@ class Frame:
     registration: trimesh.Trimesh
     reg_labels: np.ndarray  # (V,) body part labels
     params: BodyParams | None = None  # the registration (1 frame, translation-free)
+    reg_tree: cKDTree | None = None  # over the registration's vertices (anchors of samples)
 
 
 class _Registered(NamedTuple):
@@ -91,7 +92,8 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
         _, nearest = r.tree.query(v)
         mesh = trimesh.Trimesh(v, scan.faces, process=False)
         frames.append(Frame(r.take.name, r.frame, r.cond, r.tfs, mesh, labels[nearest],
-                            colors.astype(np.float32), r.mesh, labels, r.params))  # fmt: skip
+                            colors.astype(np.float32), r.mesh, labels, r.params,
+                            r.tree))  # fmt: skip
     if not frames:
         raise DataError(f"{subject.root}: no {split} frames")
     return frames
@@ -101,7 +103,9 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
 class PointBatch:
     """Samples of B frames: points (B, N, 3) deformed space, occupancy (B, N) in {0, 1},
     labels (N,) part labels or None; surface points (B, S, 3) with colours, normals, and the
-    first ``normal_count`` of them on the face."""
+    first ``normal_count`` of them on the face; anchors (B, N) and surface_anchors (B, S): each
+    point's nearest registration vertex (the start of its correspondence search with
+    ``TrainConfig.registration_starts``)."""
 
     points: Tensor
     occupancy: Tensor
@@ -110,6 +114,8 @@ class PointBatch:
     surface_colors: Tensor
     surface_normals: Tensor
     normal_count: int
+    anchors: Tensor | None = None
+    surface_anchors: Tensor | None = None
 
 
 def _counts(total: int, uniform_fraction: float | None = None,
@@ -192,8 +198,18 @@ def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: boo
                           uniform_pad, hands_from_scan) for f in frames]  # fmt: skip
     labels = parts[0][2]
     t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
+    anchors = surface_anchors = None
+    if all(f.reg_tree is not None for f in frames):
+        anchors = _anchors([f.reg_tree for f in frames], [p[0] for p in parts])
+        surface_anchors = _anchors([f.reg_tree for f in frames], [p[3] for p in parts])
     return PointBatch(t(0), t(1), None if labels is None else torch.from_numpy(labels), t(3), t(4),
-                      t(5), n_normal)  # fmt: skip
+                      t(5), n_normal, anchors, surface_anchors)  # fmt: skip
+
+
+def _anchors(trees: list[cKDTree], points: list[np.ndarray]) -> Tensor:
+    """(B, N) index of each point's nearest registration vertex, one tree per frame."""
+    return torch.from_numpy(np.stack([tree.query(p)[1] for tree, p in zip(trees, points,
+                                                                           strict=True)]))
 
 
 def frame_bbox(frame: Frame, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -291,11 +307,13 @@ class CloudBatch:
     weights: Tensor
     labels: Tensor | None
     free: Tensor | None = None  # (B, F, 3) free-space points (deformed space)
+    anchors: Tensor | None = None  # (B, N) each point's nearest registration vertex
 
 
 def sample_cloud_frame(frame: CloudFrame, n: int, rng: np.random.Generator, part_aware: bool,
                        hands_from_cloud: bool = False):  # fmt: skip
-    """Points, normals, colours, weights and labels (numpy) for one RGB-D frame.
+    """Points, normals, colours, weights, labels and nearest registration vertices (numpy) for
+    one RGB-D frame.
 
     Part-aware (X-Avatar): the official shares per part (:data:`CLOUD_SHARES`); hand points
     are the registration vertices nearest to the observed hand points (position and normal
@@ -305,7 +323,7 @@ def sample_cloud_frame(frame: CloudFrame, n: int, rng: np.random.Generator, part
     if not part_aware:
         idx = rng.integers(0, len(frame.points), n)
         return (frame.points[idx], frame.normals[idx], frame.colors[idx],
-                np.ones(n, np.float32), None)  # fmt: skip
+                np.ones(n, np.float32), None, frame.nearest_vertex[idx])  # fmt: skip
     counts = _counts(n, None, CLOUD_SHARES)
     reg = frame.registration
     chunks = []
@@ -315,12 +333,13 @@ def sample_cloud_frame(frame: CloudFrame, n: int, rng: np.random.Generator, part
         weight = np.float32(len(idx) > 0)
         pick = rng.choice(idx if len(idx) else np.arange(len(frame.points)), k)
         pts, nrm = frame.points[pick], frame.normals[pick]
+        vi = frame.nearest_vertex[pick]
         if lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND) and not hands_from_cloud:
-            vi = frame.nearest_vertex[pick]
             pts = np.asarray(reg.vertices)[vi]
             nrm = np.asarray(reg.vertex_normals)[vi]
-        chunks.append((pts, nrm, frame.colors[pick], np.full(k, weight), np.full(k, int(lab))))
-    return tuple(np.concatenate([c[j] for c in chunks]) for j in range(5))
+        chunks.append((pts, nrm, frame.colors[pick], np.full(k, weight), np.full(k, int(lab)),
+                       vi))  # fmt: skip
+    return tuple(np.concatenate([c[j] for c in chunks]) for j in range(6))
 
 
 def sample_cloud_batch(
@@ -338,5 +357,7 @@ def sample_cloud_batch(
             raise DataError("free-space samples need frames loaded with free_space=True")
         free = torch.from_numpy(np.stack([f.free[rng.integers(0, len(f.free), free_points)]
                                           for f in frames]))  # fmt: skip
+    anchors = torch.from_numpy(np.stack([p[5] for p in parts]).astype(np.int64))
     return CloudBatch(t(0), t(1), t(2), t(3),
-                      None if labels is None else torch.from_numpy(labels), free)  # fmt: skip
+                      None if labels is None else torch.from_numpy(labels), free,
+                      anchors)  # fmt: skip

@@ -42,6 +42,7 @@ class BodyPriors:
         self.surface_points = body.canonical_vertices.detach()[fh]
         self.surface_weights = body.skinning_weights[fh]
         self.body_points = body.canonical_vertices.detach()[labels == PartLabel.BODY]
+        self.vertex_weights = body.skinning_weights.detach()  # (V, J): registration starts
         self._j = j
 
     def bone_points(self, generator: torch.Generator | None = None) -> Tensor:
@@ -62,7 +63,7 @@ class BodyPriors:
 
     def to(self, device) -> "BodyPriors":
         for k in ("bone_parent", "bone_child", "joints", "joint_targets", "surface_points",
-                  "surface_weights", "body_points", "_j"):  # fmt: skip
+                  "surface_weights", "body_points", "vertex_weights", "_j"):  # fmt: skip
             setattr(self, k, getattr(self, k).to(device))
         return self
 

@@ -85,6 +85,8 @@ class TrainStep(nn.Module):
         a = self.avatar
         if hasattr(a.deformer.skinning, "clear_cache"):
             a.deformer.skinning.clear_cache()
+            # the step's voxel weights, once with their graph: the no-grad search reuses them
+            a.deformer.skinning.voxel_weights()
         terms = self._skinning_terms()
         if isinstance(batch, CloudBatch):
             terms.update(self._cloud_terms(batch, cond, tfs, step))
@@ -92,6 +94,14 @@ class TrainStep(nn.Module):
             terms.update(self._scan_terms(batch, cond, tfs, step))
         terms["total"] = sum(getattr(self.cfg, f"lambda_{k}") * v for k, v in terms.items())
         return terms
+
+    def _starts(self, points: Tensor, anchors: Tensor | None, tfs: Tensor) -> Tensor | None:
+        """Search starts (B, N, 3) of ``points`` (B, N, 3) from their nearest registration
+        vertices ``anchors`` (B, N) (TrainConfig.registration_starts), else None."""
+        if not self.cfg.registration_starts or anchors is None:
+            return None
+        weights = self.priors.vertex_weights[anchors]
+        return self.avatar.deformer.starts_from_weights(points, tfs.detach(), weights)
 
     def _skinning_terms(self) -> dict[str, Tensor]:
         c, a, terms = self.cfg, self.avatar, {}
@@ -115,7 +125,10 @@ class TrainStep(nn.Module):
             if labels is not None:
                 body = torch.full((batch.free.shape[1],), int(PartLabel.BODY), device=labels.device)
                 labels = torch.cat([labels, body.to(labels.dtype)])
-        out = a.query(points, cond, tfs, labels, differentiable=True)
+        starts = self._starts(batch.points, batch.anchors, tfs)
+        if starts is not None and batch.free is not None:  # free points: no anchor
+            starts = torch.cat([starts, torch.full_like(batch.free, float("nan"))], dim=1)
+        out = a.query(points, cond, tfs, labels, differentiable=True, starts=starts)
         sdf = sdf_from_score(out["logits"])
         ok = out["converged"][:, :n] & (batch.weights > 0)
         terms = {"sdf": L.sdf_surface_loss(sdf[:, :n], ok)}
@@ -143,7 +156,8 @@ class TrainStep(nn.Module):
 
     def _scan_terms(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int):
         c, a = self.cfg, self.avatar
-        out = a.query(batch.points, cond, tfs, batch.labels, differentiable=True)
+        starts = self._starts(batch.points, batch.anchors, tfs)
+        out = a.query(batch.points, cond, tfs, batch.labels, differentiable=True, starts=starts)
         terms = {"occ": L.occupancy_loss(out["logits"], batch.occupancy)}
         if c.lambda_bone:
             terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
@@ -151,7 +165,8 @@ class TrainStep(nn.Module):
         if c.lambda_normal > 0 or use_rgb:
             # surface points: find their canonical correspondences (full init set), then
             # normals (face slice) and colours
-            surf = a.query(batch.surface, cond, tfs, None, differentiable=True)
+            starts = self._starts(batch.surface, batch.surface_anchors, tfs)
+            surf = a.query(batch.surface, cond, tfs, None, differentiable=True, starts=starts)
             normals, rgb = a.normals_and_color(
                 surf["xc"], cond, tfs, color=use_rgb, create_graph=True
             )
@@ -354,7 +369,8 @@ class Trainer:
         if self.poses is not None:  # a second group: the pose offsets, at their own rate
             groups.append({"params": list(self.poses.parameters()), "lr": self.cfg.pose_lr})
         self.base_lrs = [g["lr"] for g in groups]
-        self.opt = torch.optim.Adam(groups)
+        # the fused kernel: one pass over the ~12M voxel logits instead of a dozen (CPU and CUDA)
+        self.opt = torch.optim.Adam(groups, fused=self.device.type in ("cpu", "cuda"))
         if opt_state is not None:
             self.opt.load_state_dict(opt_state)
 
@@ -526,10 +542,9 @@ def _to(batch: PointBatch | CloudBatch, dev: torch.device) -> PointBatch | Cloud
             batch.free = batch.free.to(dev)
     else:
         names = ("points", "occupancy", "surface", "surface_colors", "surface_normals")
-    for k in names:
-        setattr(batch, k, getattr(batch, k).to(dev))
-    if batch.labels is not None:
-        batch.labels = batch.labels.to(dev)
+    for k in (*names, "labels", "anchors", "surface_anchors"):
+        if getattr(batch, k, None) is not None:
+            setattr(batch, k, getattr(batch, k).to(dev))
     return batch
 
 
