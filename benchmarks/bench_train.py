@@ -1,12 +1,21 @@
-"""Training cost: part-aware vs all-bone ("full") initialisation, measured in the same run.
+"""Training cost: part-aware vs all-bone ("full") initialisation, and the quick preset's fast
+path vs its reference path, measured in the same run.
 
-    python benchmarks/bench_train.py [--steps 100] [--paper]
+    python benchmarks/bench_train.py [--steps 100] [--paper] [--throughput STEPS] [--subject S]
 
 Measures, on a synthetic subject: correspondence-search time and full training-step time with
 part-aware init (each point starts from its part's bone group) vs the all-bone set (every point
 starts from "full"), for the quick preset (and the paper preset with --paper, on fewer points);
 then a quick-preset training run: wall time, held-out occupancy accuracy per validation, peak
-memory.  The paper reports 1.29 vs 3.85 s/it (≈3×) on a GPU.  Writes benchmarks/results/train.json.
+memory.  The paper reports 1.29 vs 3.85 s/it (≈3×) on a GPU.
+
+``--throughput STEPS`` (issue 12): the quick preset at the quick demo's sizes trained STEPS steps
+on the reference path (every point searches from its part's init bones; eight-corner voxel
+lookups) and on the fast one (registration starts, fused ``grid_sample`` lookups), then the
+fast one again for the reference's wall time; s/it, points/s and held-out occupancy accuracy
+of each (the same held-out points).  ``--subject`` reuses a subject folder (default: the quick
+demo's subject, synthesised).  Writes benchmarks/results/train.json (throughput:
+train_throughput.json).
 """
 
 import argparse
@@ -25,6 +34,7 @@ from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
 from xavatar.methods import get_method, set_fields
 from xavatar.model.avatar import XAvatar
+from xavatar.model.skinning import VoxelGrids
 from xavatar.train import losses as L
 from xavatar.train.data import load_frames, sample_batch
 from xavatar.train.init import initialise
@@ -63,13 +73,74 @@ def step_times(preset_name: str, subject: Subject, points: int, repeats: int = 3
     return out
 
 
+def _quick_run(subject: Path, out: Path, steps: int, fast: bool) -> dict:
+    """The quick preset at the quick demo's sizes, ``steps`` steps on the fast or the
+    reference path; wall time, s/it, points/s, final held-out accuracy."""
+    from xavatar.demo import demo_settings
+
+    method = get_method("xavatar")
+    config = method.config("quick")
+    set_fields(config, {**demo_settings(quick=True).overrides, "train.val_every": steps,
+                        "train.registration_starts": fast})  # fmt: skip
+    VoxelGrids.fused = fast
+    try:
+        start = time.perf_counter()
+        run = method.fit(subject, out, config, max_steps=steps)
+        wall = time.perf_counter() - start
+    finally:
+        VoxelGrids.fused = True
+    points = config.train.points_per_frame * config.train.frames_per_batch
+    return {"steps": steps, "wall_s": wall, "s_per_it": run["s_per_it"],
+            "points_per_s": points / run["s_per_it"],
+            "val_accuracy": run["val_accuracy"]}  # fmt: skip
+
+
+def throughput(args, tmp: Path) -> dict:
+    if args.subject is not None:
+        subject = args.subject
+    else:
+        from xavatar.demo import demo_settings
+
+        subject = tmp / "demo-subject"
+        synthesize_subject(subject, demo_settings(quick=True).synth)
+    ref = _quick_run(subject, tmp / "reference", args.throughput, fast=False)
+    fast = _quick_run(subject, tmp / "fast", args.throughput, fast=True)
+    equal = max(1, round(args.throughput * ref["wall_s"] / fast["wall_s"]))
+    fast_equal = _quick_run(subject, tmp / "fast-equal-wall", equal, fast=True)
+    report = {"torch": torch.__version__, "threads": torch.get_num_threads(),
+              "subject": str(subject), "reference": ref, "fast": fast,
+              "fast_equal_wall": fast_equal,
+              "throughput_ratio": fast["points_per_s"] / ref["points_per_s"],
+              "note": "same machine, same run; reference = part-aware init sets and "
+                      "eight-corner voxel lookups, fast = registration starts and grid_sample "
+                      "lookups (both with the one-gather corner sum, voxel weights once per "
+                      "step, fused Adam)"}  # fmt: skip
+    for name in ("reference", "fast", "fast_equal_wall"):
+        r = report[name]
+        print(f"{name:16s} {r['steps']:4d} steps {r['wall_s']:6.0f} s  {r['s_per_it']:.2f} s/it  "
+              f"{r['points_per_s']:6.0f} pts/s  held-out accuracy {r['val_accuracy']:.4f}")
+    print(f"throughput ratio fast / reference: {report['throughput_ratio']:.2f}x")
+    return report
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--paper", action="store_true", help="also time the paper preset")
+    ap.add_argument("--throughput", type=int, default=0, metavar="STEPS",
+                    help="only the fast-vs-reference training comparison, STEPS steps")
+    ap.add_argument("--subject", type=Path, default=None, help="subject of --throughput")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "train.json")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    if args.throughput:
+        with tempfile.TemporaryDirectory() as tmp:
+            report = throughput(args, Path(tmp))
+        report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        out = args.out.with_name("train_throughput.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=1))
+        return
     report = {"torch": torch.__version__, "threads": torch.get_num_threads()}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "subject"

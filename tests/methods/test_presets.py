@@ -62,8 +62,12 @@ def test_snarf_is_x_avatar_with_its_four_differences():
     for preset in ("quick", "paper", "quick-rgbd", "paper-rgbd"):
         x, s = _resolved("xavatar", preset), _resolved("snarf", preset)
         diff = {f"{k}.{f}" for k in ("model", "train") for f in x[k] if x[k][f] != s[k][f]}
-        assert diff == {"model.condition", "train.part_aware", "train.rig",
-                        "train.lambda_surface"}  # fmt: skip
+        # X-Avatar's speed design of the quick presets (starts from the registration) is off
+        expected = {"model.condition", "train.part_aware", "train.rig", "train.lambda_surface"}
+        if x["train"]["registration_starts"]:
+            expected.add("train.registration_starts")
+        assert diff == expected
+        assert not s["train"]["registration_starts"]
         assert s["model"]["condition"] == "pose" and s["train"]["rig"] == "body_only"
 
 

@@ -84,6 +84,14 @@ def test_tracked_surface_matches_per_frame_extraction(anny_body):
         assert _surface_distance_mm(v_ref, f_ref, v_trk, f_trk) < 1.0
         moved.append(tracker.vertices.clone())
     assert tracker.extractions == 1  # tracked, not re-extracted
+    # the texture features the tracker hands on are the geometry network's at its vertices
+    with torch.no_grad():
+        _, embedded, feature = avatar.occupancy_and_features(tracker.vertices, cond[2:3])
+    assert torch.allclose(tracker.features[1], feature, atol=1e-5)
+    assert torch.allclose(tracker.features[0], embedded)
+    # the same condition again: the surface is already there, no vertex takes a gradient step
+    posed_mesh(avatar, cond[2:3], posed.bone_transforms[2:3], 64, "track", tracker=tracker)
+    assert tracker.extractions == 1 and tracker.stepped < 0.01 * tracker.vertices.shape[1]
     assert (moved[2] - moved[0]).norm(dim=-1).max() > 1e-3  # the surface did move
     # a tracker that may not fail anywhere re-extracts instead
     strict = SurfaceTracker(avatar, 64, tolerance=0.0, max_failures=0.0)

@@ -85,3 +85,74 @@ def test_search_with_pre_blended_voxels_equals_search_with_blended_weights():
     assert (a[1] == b[1]).all() and a[1].any(-1).float().mean() > 0.9
     err = (a[0] - xc[:, :, None]).norm(dim=-1)
     assert ((err < 1e-8) & a[1]).any(-1).float().mean() > 0.9
+
+
+def test_fused_lookup_equals_the_eight_corner_sum_inside_and_outside_the_boxes():
+    """grid_sample (no gradient taken) and the explicit corner sum (gradients, reference) give
+    the same values, border clamping and part-box overrides included; the reference path is
+    also what a gradient-taking call sees."""
+    field = _field(torch.float32)
+    grids, values = field.grids, [w.detach() for w in field.voxel_weights()]
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(500, 3, generator=g) * 2.8 - 1.4  # a fifth of them outside the body box
+    with torch.no_grad():
+        fused = grids.interpolate(values, x)
+        reference = grids.interpolate(values, x, reference=True)
+    assert_close(fused, reference, rtol=0, atol=1e-6)
+    assert_close(fused.sum(-1), torch.ones(500), rtol=0, atol=1e-5)  # still weights
+    xg = x.clone().requires_grad_(True)
+    with_grad = grids.interpolate(values, xg)
+    assert with_grad.requires_grad and with_grad.grad_fn is not None
+    assert_close(with_grad.detach(), reference, rtol=0, atol=1e-6)
+    assert grids.interpolate(values, x[:0]).shape == (0, values[0].shape[1])
+
+
+def test_interpolation_gradient_matches_finite_differences():
+    """The one-gather corner sum is differentiable in x and in the voxel values (float64)."""
+    field = _field()
+    g = torch.Generator().manual_seed(5)
+    x = (torch.rand(6, 3, generator=g, dtype=torch.float64) - 0.5) * 1.5
+    values = [torch.randn(v.shape, generator=g, dtype=torch.float64).requires_grad_(True)
+              for v in field.voxel_weights()]  # fmt: skip
+    xg = x.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: field.grids.interpolate(values, p), (xg,))
+    assert torch.autograd.gradcheck(lambda v: field.grids.interpolate([v, *values[1:]], x),
+                                    (values[0],))  # fmt: skip
+
+
+def test_voxel_weights_computed_with_a_graph_serve_the_no_grad_search():
+    """One hierarchical softmax per training step: the no-grad lookup reuses the grad-mode
+    weights (detached) while the logits are unchanged, and recomputes once they change."""
+    field = _field()
+    with_graph = field.voxel_weights()
+    with torch.no_grad():
+        reused = field.voxel_weights()
+    assert not reused[0].requires_grad
+    assert reused[0].data_ptr() == with_graph[0].data_ptr()
+    with torch.no_grad():
+        field.logits[0].add_(0.1)
+        fresh = field.voxel_weights()
+    assert fresh[0].data_ptr() != with_graph[0].data_ptr()
+
+
+def test_a_start_from_the_true_weights_is_the_root():
+    """starts_from_weights with the weights a point was skinned with is its canonical point
+    (exact LBS inverse), so a search from it converges at once; a non-finite start counts as
+    not converged."""
+    field, tfs = _field(), _transforms(2, scale=0.3)
+    g = torch.Generator().manual_seed(6)
+    xc = (torch.rand(2, 40, 3, generator=g, dtype=torch.float64) - 0.5) * 1.2
+    deformer = ForwardDeformer(field, max_steps=30, tolerance=1e-10, divergence=10)
+    with torch.no_grad():
+        weights = field(xc)
+        xd = deformer.forward_skinning(xc, tfs)
+        starts = deformer.starts_from_weights(xd, tfs, weights)
+        assert_close(starts, xc, rtol=0, atol=1e-12)
+        starts[0, 3] = float("nan")
+        cand, conv, res = deformer.search_from(xd, tfs, starts[:, :, None])
+    assert cand.shape == (2, 40, 1, 3) and conv.shape == res.shape == (2, 40, 1)
+    assert not conv[0, 3, 0] and torch.isinf(res[0, 3, 0])
+    keep = torch.ones(2, 40, dtype=torch.bool)
+    keep[0, 3] = False
+    assert conv[..., 0][keep].all()
+    assert_close(cand[..., 0, :][keep], xc[keep], rtol=0, atol=1e-9)

@@ -21,7 +21,10 @@ def snarf_config(base: NeuralConfig) -> NeuralConfig:
     """SNARF's settings on top of an X-Avatar config of the same sizes."""
     cfg = copy_config(base)
     cfg.model = replace(cfg.model, condition="pose")
-    cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0)
+    # all-bone inits, never the registration's starts (those would give it X-Avatar's
+    # part knowledge, and more)
+    cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0,
+                        registration_starts=False)  # fmt: skip
     return cfg
 
 

@@ -3,7 +3,8 @@ expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
 for a 2-core CPU (smaller fields, a voxel skinning field, a body-SDF geometry prior, fewer
-points and steps).  Each has an RGB-D twin (:func:`rgbd_config`, seed §2.6).
+points and steps, correspondence searches that start from the registration).  Each has an
+RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
 from dataclasses import replace
@@ -48,6 +49,7 @@ QUICK = NeuralConfig(
         val_every=100,
         val_points=3000,
         pose_decay_steps=400,
+        registration_starts=True,
     ),
 )
 

@@ -160,13 +160,24 @@ class XAvatar(nn.Module):
         cond_rgb = torch.cat([embedded.expand(*feature.shape[:-1], -1), feature], dim=-1)
         return torch.sigmoid(self.color_net(torch.cat([x, normals], dim=-1), cond_rgb))
 
-    def color(self, xc: Tensor, normals: Tensor, cond: Tensor) -> Tensor:
+    def color(self, xc: Tensor, normals: Tensor, cond: Tensor,
+              features: tuple[Tensor, Tensor] | None = None) -> Tensor:  # fmt: skip
         """Colours (B, N, 3) in [0, 1] at canonical xc (B, N, 3) for given deformed-space
         normals (B, N, 3) — e.g. the posed mesh's vertex normals, which skips the two gradients
-        :meth:`normals_and_color` takes (the field's normal of the same surface)."""
+        :meth:`normals_and_color` takes (the field's normal of the same surface).
+        ``features``: the geometry network's (embedding, feature) at xc from
+        :meth:`occupancy_and_features`, to skip its forward pass."""
+        if features is None:
+            _, *features = self.occupancy_and_features(xc, cond)
+        return self._rgb(xc, normals, *features)
+
+    def occupancy_and_features(self, xc: Tensor, cond: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`canonical_occupancy` at xc (B, N, 3) → score (B, N), with the texture
+        field's inputs from the same pass: condition embedding (B, 1, E) and the geometry
+        network's last hidden features (B, N, W)."""
         c = (cond * self.cond_mask)[:, None, :]
-        _, embedded, feature = self.shape_net(xc, c, return_features=True)
-        return self._rgb(xc, normals, embedded, feature)
+        out, embedded, feature = self.shape_net(xc, c, return_features=True)
+        return self._score(out[..., 0], xc), embedded, feature
 
     # ---- deformed space ------------------------------------------------------------------
     def query(

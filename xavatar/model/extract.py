@@ -51,10 +51,12 @@ def posed_mesh(
     """
     dev = avatar.bbox_min.device
     cond, tfs = cond.to(dev), tfs.to(dev)
+    features = None  # the texture field's inputs, where tracking already computed them
     if mode == "track":
         if tracker is None:
             raise ValueError("track mode needs the sequence's SurfaceTracker")
         xc, f = tracker.surface(cond)
+        features = tracker.features
         v = xc[0].cpu().numpy()
         xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
     elif mode == "fast":
@@ -84,7 +86,8 @@ def posed_mesh(
         for s in range(0, xc.shape[1], COLOR_CHUNK):
             part = slice(s, s + COLOR_CHUNK)
             if normals == "mesh":
-                c = avatar.color(xc[:, part].float(), n[:, part], cond)
+                given = None if features is None else (features[0], features[1][:, part])
+                c = avatar.color(xc[:, part].float(), n[:, part], cond, given)
             else:
                 _, c = avatar.normals_and_color(xc[:, part], cond, tfs)
             rgb.append(c[0].detach().cpu().numpy())
@@ -124,30 +127,40 @@ class SurfaceTracker:
 
     Frame to frame only the condition (θ_b, ψ) changes, and with it the canonical iso-surface
     moves by millimetres to centimetres (folds, expressions).  Instead of marching cubes per
-    frame, each vertex takes ``steps`` Newton steps x ← x − f(x) ∇f / |∇f|² on the frame's
+    frame, each vertex takes up to ``steps`` Newton steps x ← x − f(x) ∇f / |∇f|² on the frame's
     occupancy logit (along the normal, so the triangulation stays valid).  Where that fails —
     a vertex still farther than ``tolerance`` (m, estimated |f| / |∇f|) from the iso-surface
     after its steps, e.g. where the topology changes — the whole surface is re-extracted at
     full resolution (``extractions`` counts those).  Compared with per-frame extraction in
     tests/model/test_extract.py and benchmarks/bench_animate.py.
+
+    Each frame starts with one forward pass over all vertices (no gradient); only vertices
+    whose estimated distance — |f| over ``slack`` × the gradient norm last measured there — is
+    above ``tolerance / 10`` take gradient steps, and that pass's hidden features serve the
+    texture field (``features``: (embedding, features) of the returned vertices, or None right
+    after an extraction).
     """
 
     def __init__(self, avatar: XAvatar, resolution: int, steps: int = 3,
                  tolerance: float = 1e-3, max_step: float = 0.01,
-                 max_failures: float = 0.005) -> None:  # fmt: skip
+                 max_failures: float = 0.005, slack: float = 0.5) -> None:  # fmt: skip
         self.avatar, self.resolution, self.steps = avatar, resolution, steps
         self.tolerance, self.max_step, self.max_failures = tolerance, max_step, max_failures
+        self.slack = slack
         self.vertices: Tensor | None = None  # (1, V, 3) canonical
         self.faces: np.ndarray | None = None
+        self.grad_norm: Tensor | None = None  # (1, V) |∇f| last measured at each vertex
+        self.features: tuple[Tensor, Tensor] | None = None
         self.extractions = 0
+        self.stepped = 0  # vertices that took gradient steps in the last tracked frame
 
     def surface(self, cond: Tensor) -> tuple[Tensor, np.ndarray]:
         """Canonical vertices (1, V, 3) and faces (F, 3) of the iso-surface for cond (1, C)."""
         if self.vertices is not None:
-            moved, distance = self._newton(self.vertices, cond)
+            moved, distance, grad_norm, features = self._newton(self.vertices, cond)
             failed = ~torch.isfinite(distance) | (distance > self.tolerance)
             if float(failed.float().mean()) <= self.max_failures:
-                self.vertices = moved
+                self.vertices, self.grad_norm, self.features = moved, grad_norm, features
                 return moved, self.faces
         self._extract(cond)
         return self.vertices, self.faces
@@ -155,27 +168,41 @@ class SurfaceTracker:
     def _extract(self, cond: Tensor) -> None:
         v, f = canonical_surface(self.avatar, cond, self.resolution)
         self.vertices, self.faces = torch.from_numpy(v)[None].to(self.avatar.bbox_min.device), f
+        self.grad_norm, self.features = None, None
         self.extractions += 1
 
-    def _newton(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
-        """Up to ``steps`` Newton steps towards f = 0; returns the points (1, V, 3) and an upper
-        estimate of their distance |f| / |∇f| (m) to the iso-surface.
+    def _gradient(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            logit = self.avatar.canonical_occupancy(xg, cond)
+            grad = torch.autograd.grad(logit.sum(), xg)[0]
+        return logit.detach(), grad
+
+    def _newton(self, x: Tensor, cond: Tensor):
+        """Newton steps towards f = 0 where needed; returns the points (1, V, 3), an upper
+        estimate of their distance |f| / |∇f| (m) to the iso-surface (1, V), the gradient
+        norms (1, V) and the texture features at the returned points.
 
         A point leaves the active set once its estimated distance before a step is below
         ``tolerance / 10`` (that step only brings it closer), so later steps touch only the
         few points still moving; the others keep that small estimate.
         """
         x = x.detach().clone()
-        distance = torch.full(x.shape[:-1], float("inf"), device=x.device)
-        active = torch.arange(x.shape[1], device=x.device)
+        with torch.no_grad():
+            score, embedded, feature = self.avatar.occupancy_and_features(x, cond)
+        if self.grad_norm is None:  # just extracted: measure every vertex
+            grad_norm = torch.full(x.shape[:-1], float("inf"), device=x.device)
+            distance = grad_norm.clone()
+            active = torch.arange(x.shape[1], device=x.device)
+        else:
+            grad_norm = self.grad_norm.clone()
+            distance = score.abs() / (self.slack * grad_norm).clamp_min(1e-6)
+            active = (distance[0] >= self.tolerance / 10).nonzero().squeeze(-1)
+        moved = active
         for _ in range(self.steps):
             if active.numel() == 0:
                 break
-            with torch.enable_grad():
-                xg = x[:, active].requires_grad_(True)
-                logit = self.avatar.canonical_occupancy(xg, cond)
-                grad = torch.autograd.grad(logit.sum(), xg)[0]
-            logit = logit.detach()
+            logit, grad = self._gradient(x[:, active], cond)
             norm2 = grad.pow(2).sum(-1).clamp_min(1e-12)
             step = (logit / norm2)[..., None] * grad
             length = step.norm(dim=-1, keepdim=True)
@@ -183,12 +210,14 @@ class SurfaceTracker:
             x[:, active] -= step
             estimate = logit.abs() / norm2.sqrt()
             distance[:, active] = estimate
+            grad_norm[:, active] = norm2.sqrt()
             active = active[estimate[0] >= self.tolerance / 10]
         if active.numel():  # still moving after the last step: measure where they ended
-            xa = x[:, active]
-            with torch.enable_grad():
-                xg = xa.requires_grad_(True)
-                logit = self.avatar.canonical_occupancy(xg, cond)
-                grad = torch.autograd.grad(logit.sum(), xg)[0]
-            distance[:, active] = logit.detach().abs() / grad.norm(dim=-1).clamp_min(1e-6)
-        return x, distance
+            logit, grad = self._gradient(x[:, active], cond)
+            grad_norm[:, active] = grad.norm(dim=-1)
+            distance[:, active] = logit.abs() / grad_norm[:, active].clamp_min(1e-6)
+        self.stepped = moved.numel()
+        if moved.numel():  # the texture features where the vertices moved
+            with torch.no_grad():
+                feature[:, moved] = self.avatar.occupancy_and_features(x[:, moved], cond)[2]
+        return x, distance, grad_norm, (embedded, feature)

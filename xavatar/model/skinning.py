@@ -131,10 +131,11 @@ class VoxelGrids(nn.Module):
     Values are stored per box as (D·H·W, C) rows, so interpolation gathers contiguous rows.
     """
 
+    #: False: every lookup runs the reference eight-corner sum (the benchmarks' reference path)
+    fused: bool = True
+
     def __init__(self, boxes) -> None:
         super().__init__()
-        #: False: every lookup runs the reference eight-corner sum (benchmarks compare the two)
-        self.fused = True
         self.res = [tuple(int(r) for r in res) for _, _, res in boxes]
         self._corners = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1)
                                       for dx in (0, 1)])  # fmt: skip
