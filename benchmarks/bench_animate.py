@@ -3,7 +3,7 @@ vs exact mode (the faithful reference: extraction on a posed grid with root find
 query), on a quick-preset run (one of every --every motion frames).
 Writes benchmarks/results/animate.json.
 
-    python benchmarks/bench_animate.py [--run RUN --motion TAKE]
+    python benchmarks/bench_animate.py [--run RUN --motion TAKE] [--no-exact]
 
 Without --run it synthesises a small subject and trains 30 quick steps first (a few minutes).
 """
@@ -86,6 +86,8 @@ def main() -> None:
     ap.add_argument("--run", type=Path)
     ap.add_argument("--motion", type=Path)
     ap.add_argument("--every", type=int, default=2, help="animate every n-th motion frame")
+    ap.add_argument("--no-exact", action="store_true",
+                    help="skip the exact-mode reference at 64³ and the colour paths (minutes)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "animate.json")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -113,6 +115,10 @@ def main() -> None:
             print(f"track vs fast (reference) at {res}³: {ratio:.1f}x"
                   f" faster, mean distance {max(d['mean']):.3f} mm, max {max(d['max']):.1f} mm,"
                   f" components {d['components']}")  # fmt: skip
+        if args.no_exact:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(report, indent=1))
+            return
         # the exact path (root finding for every grid query) is the faithful reference; it is
         # measured at 64³ because at 128³ it takes minutes per frame on a CPU
         report["fast_64_s_per_frame"] = timed("fast", 64)

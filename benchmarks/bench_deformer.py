@@ -4,17 +4,19 @@ recovered canonical points (issue 12).
     python benchmarks/bench_deformer.py [--points 2000] [--frames 2] [--subject S]
 
 The truth: canonical points near the subject-shaped body (vertices of every part plus a normal
-offset of up to ±2 cm, as clothes), their skinning weights from the body model
-(``template_weight_fn``), and their deformed positions under the poses of the subject's
-registrations.  Both deformers' fields are fitted to the same weights, then search for the
-canonical points of the deformed ones:
+offset of up to ±2 cm, as clothes) under the poses of the subject's registrations.  Both
+deformers' fields are fitted to the body model's weights (``template_weight_fn``); each path
+then recovers the canonical points from their deformed positions *under its own field* (so the
+error measures the search, not how well a field fits the body's weights — that is reported
+separately as the weight error):
 
 * faithful — X-Avatar's: the MLP skinning field (128 × 5), part-aware init sets (each point
   from every bone of its part's group), 50 Broyden steps; the best candidate is the *closest to
   the truth* (an oracle: a real search can only do worse by choosing another);
 * fast — the quick preset's: the voxel skinning field with pre-blended transforms, one start
   per point from its nearest registration vertex's weights (``starts_from_weights``), the
-  part-aware set only where that does not converge, 30 Broyden steps.
+  part-aware set only where that does not converge, 30 Broyden steps;
+* voxel+part — the two levers apart: the voxel field with the faithful part-aware init sets.
 
 Reported per path: seconds, converged fraction (a candidate within the Broyden tolerance),
 mean and p95 error (mm) of the recovered canonical point, fraction recovered within 1 mm, and
@@ -29,9 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
-from xavatar.body import lbs
 from xavatar.body.parts import GROUP_OF_PART, PartLabel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.synth.config import SynthConfig
@@ -60,11 +60,9 @@ def truth(body, frames, points: int, rng) -> dict:
     thin = labels[idx] != PartLabel.BODY
     offset[thin] *= 0.25
     xc = v[idx] + offset * normals[idx]
-    weights = template_weight_fn(body)(xc)
     tfs = torch.stack([f.tfs for f in frames])
-    xd = lbs.skin_points(xc[None], lbs.blend_rows(weights[None], tfs))
-    return {"xc": xc, "labels": labels[idx], "weights": weights, "xd": xd, "tfs": tfs,
-            "registrations": [np.asarray(f.registration.vertices) for f in frames]}  # fmt: skip
+    return {"xc": xc, "labels": labels[idx], "weights": template_weight_fn(body)(xc), "tfs": tfs,
+            "trees": [f.reg_tree for f in frames]}  # fmt: skip
 
 
 def _canonical_mesh(body):
@@ -106,8 +104,14 @@ def oracle_pick(cand, conv, xc_true):
     return pick, conv.any(-1)
 
 
+def deformed(deformer, t) -> torch.Tensor:
+    """The truth's deformed points (B, N, 3) under ``deformer``'s own skinning field."""
+    b = t["tfs"].shape[0]
+    return deformer.forward_skinning(t["xc"][None].expand(b, -1, -1), t["tfs"])
+
+
 def run_faithful(deformer, body, t) -> tuple[torch.Tensor, torch.Tensor, float]:
-    xd, tfs = t["xd"], t["tfs"]
+    xd, tfs = deformed(deformer, t), t["tfs"]
     b, n, _ = xd.shape
     xc = xd.new_zeros(b, n, 3)
     ok = torch.zeros(b, n, dtype=torch.bool)
@@ -119,12 +123,12 @@ def run_faithful(deformer, body, t) -> tuple[torch.Tensor, torch.Tensor, float]:
 
 
 def run_fast(deformer, body, t) -> tuple[torch.Tensor, torch.Tensor, float, float]:
-    xd, tfs = t["xd"], t["tfs"]
+    xd, tfs = deformed(deformer, t), t["tfs"]
     b, n, _ = xd.shape
     vertex_weights = body.skinning_weights.detach()
-    start = time.perf_counter()
-    anchors = torch.from_numpy(np.stack([cKDTree(r).query(xd[i].numpy())[1]
-                                         for i, r in enumerate(t["registrations"])]))  # fmt: skip
+    start = time.perf_counter()  # the anchors' KD-tree lookup included (its tree is the frame's)
+    anchors = torch.from_numpy(np.stack([tree.query(xd[i].numpy())[1]
+                                         for i, tree in enumerate(t["trees"])]))  # fmt: skip
     starts = deformer.starts_from_weights(xd, tfs, vertex_weights[anchors])
     cand, conv, _ = deformer.search_from(xd, tfs, starts[:, :, None])
     xc, ok = cand[:, :, 0], conv[:, :, 0]
@@ -181,16 +185,19 @@ def main() -> None:
     voxel.fit_to(template_weight_fn(body))
     faithful = ForwardDeformer(mlp, paper.broyden_steps, paper.broyden_tolerance)
     fast = ForwardDeformer(voxel, 30, quick.broyden_tolerance)
-    n = t["xd"].shape[0] * t["xd"].shape[1]
-    print(f"{n} deformed points ({args.frames} frames × {t['xd'].shape[1]})")
+    n = t["tfs"].shape[0] * t["xc"].shape[0]
+    print(f"{n} deformed points ({args.frames} frames × {t['xc'].shape[0]})")
     with torch.no_grad():
         xc_a, ok_a, s_a = run_faithful(faithful, body, t)
         xc_b, ok_b, s_b, fallback = run_fast(fast, body, t)
+        xc_c, ok_c, s_c = run_faithful(fast, body, t)  # the two levers apart
     report = {"torch": torch.__version__, "threads": torch.get_num_threads(), "points": n,
               "faithful": summary("faithful", xc_a, ok_a, s_a, t, mlp),
-              "fast": summary("fast", xc_b, ok_b, s_b, t, voxel)}  # fmt: skip
+              "fast": summary("fast", xc_b, ok_b, s_b, t, voxel),
+              "voxel_part_aware": summary("voxel+part", xc_c, ok_c, s_c, t, voxel)}  # fmt: skip
     report["fast"]["fallback_fraction"] = fallback
     report["time_ratio"] = s_a / s_b
+    report["time_ratio_voxel_part_aware"] = s_a / s_c
     report["note"] = ("same points, same run; faithful = MLP skinning + part-aware init "
                       "sets, 50 Broyden steps, oracle choice among candidates; fast = voxel "
                       "skinning, registration starts (part-aware set only where they fail), "

@@ -72,16 +72,18 @@ DEMO_PRESETS = {
     # The subject wears a skirt (a loose garment that bridges the legs, as in X-Humans): without
     # one every synthetic garment is an offset of the body surface, which SMPLX+D reproduces
     # by construction and which would say nothing about the methods.
-    # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 12 test frames), short training
+    # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 12 test frames), short training.
+    # Every implicit method is evaluated at the same resolution (192³ quick, 256³ default):
+    # tracked animation (animate --mode track) makes that affordable.
     "quick": DemoSettings(
         SynthConfig(frames=16, test_frames=6, skirt=True),
         steps=135,
-        resolution=128,
+        resolution=192,
         overrides={"train.points_per_frame": 1000, "train.rgb_start": 75},
     ),
     # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
     "default": DemoSettings(
-        SynthConfig(skirt=True), steps=400, resolution=192, overrides={"train.rgb_start": 150}
+        SynthConfig(skirt=True), steps=400, resolution=256, overrides={"train.rgb_start": 150}
     ),
 }
 

@@ -77,7 +77,8 @@ def test_search_with_pre_blended_voxels_equals_search_with_blended_weights():
     slow = ForwardDeformer(_NoFastPath(field), max_steps=40, tolerance=1e-10, divergence=10)
     with torch.no_grad():
         xd = fast.forward_skinning(xc, tfs)
-        assert_close(xd, slow.forward_skinning(xc, tfs), rtol=0, atol=0)
+        # no autograd: the voxel field skins through its pre-blended transforms (rounding only)
+        assert_close(xd, slow.forward_skinning(xc, tfs), rtol=0, atol=1e-12)
         assert_close(xd, lbs.linear_blend_skinning(xc, field(xc), tfs), rtol=0, atol=1e-12)
     bones = torch.tensor([0, 2, 4])
     a, b = fast.search(xd, tfs, bones), slow.search(xd, tfs, bones)

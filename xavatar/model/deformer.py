@@ -44,7 +44,17 @@ class ForwardDeformer(nn.Module):
         return lbs.blend_rows_per_frame(weights, tfs, batch)
 
     def forward_skinning(self, xc: Tensor, tfs: Tensor) -> Tensor:
-        """Canonical points xc (B, N, 3) → deformed (B, N, 3) with the learned weights."""
+        """Canonical points xc (B, N, 3) → deformed (B, N, 3) with the learned weights.
+        Without autograd a voxel field interpolates its pre-blended transforms (12 channels
+        instead of J weights; the same values, as in the search)."""
+        grad = torch.is_grad_enabled() and (xc.requires_grad or tfs.requires_grad
+                                            or any(p.requires_grad for p in self.parameters()))
+        if not grad and hasattr(self.skinning, "pre_blend"):
+            b, n, _ = xc.shape
+            rows = torch.arange(b, device=xc.device).repeat_interleave(n)
+            blended = self.skinning.blended_at(self.skinning.pre_blend(tfs), xc.reshape(-1, 3),
+                                               rows)  # fmt: skip
+            return lbs.skin_points(xc.reshape(-1, 3), blended).view(b, n, 3)
         return lbs.skin_points(xc, lbs.blend_rows(self.weights(xc), tfs))
 
     @torch.no_grad()

@@ -116,9 +116,10 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     counter-clockwise faces marching cubes gives)."""
     tri = vertices[faces]
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2·area
-    n = np.zeros_like(vertices, dtype=np.float64)
-    for k in range(3):
-        np.add.at(n, faces[:, k], face_n)
+    # each face's normal added to its three vertices (bincount: a single pass, unlike add.at)
+    idx = faces.reshape(-1)
+    n = np.stack([np.bincount(idx, np.repeat(face_n[:, c], 3), minlength=len(vertices))
+                  for c in range(3)], axis=1)  # fmt: skip
     return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
@@ -136,17 +137,18 @@ class SurfaceTracker:
 
     Each frame starts with one forward pass over all vertices (no gradient); only vertices
     whose estimated distance — |f| over ``slack`` × the gradient norm last measured there — is
-    above ``tolerance / 10`` take gradient steps, and that pass's hidden features serve the
+    above ``settled`` (m) take gradient steps, and that pass's hidden features serve the
     texture field (``features``: (embedding, features) of the returned vertices, or None right
     after an extraction).
     """
 
     def __init__(self, avatar: XAvatar, resolution: int, steps: int = 3,
                  tolerance: float = 1e-3, max_step: float = 0.01,
-                 max_failures: float = 0.005, slack: float = 0.5) -> None:  # fmt: skip
+                 max_failures: float = 0.005, slack: float = 0.8,
+                 settled: float = 5e-4) -> None:  # fmt: skip
         self.avatar, self.resolution, self.steps = avatar, resolution, steps
         self.tolerance, self.max_step, self.max_failures = tolerance, max_step, max_failures
-        self.slack = slack
+        self.slack, self.settled = slack, settled
         self.vertices: Tensor | None = None  # (1, V, 3) canonical
         self.faces: np.ndarray | None = None
         self.grad_norm: Tensor | None = None  # (1, V) |∇f| last measured at each vertex
@@ -184,8 +186,8 @@ class SurfaceTracker:
         norms (1, V) and the texture features at the returned points.
 
         A point leaves the active set once its estimated distance before a step is below
-        ``tolerance / 10`` (that step only brings it closer), so later steps touch only the
-        few points still moving; the others keep that small estimate.
+        ``settled`` (m; that step only brings it closer), so later steps touch only the few
+        points still moving; the others keep that small estimate.
         """
         x = x.detach().clone()
         with torch.no_grad():
@@ -197,7 +199,7 @@ class SurfaceTracker:
         else:
             grad_norm = self.grad_norm.clone()
             distance = score.abs() / (self.slack * grad_norm).clamp_min(1e-6)
-            active = (distance[0] >= self.tolerance / 10).nonzero().squeeze(-1)
+            active = (distance[0] >= self.settled).nonzero().squeeze(-1)
         moved = active
         for _ in range(self.steps):
             if active.numel() == 0:
@@ -211,7 +213,7 @@ class SurfaceTracker:
             estimate = logit.abs() / norm2.sqrt()
             distance[:, active] = estimate
             grad_norm[:, active] = norm2.sqrt()
-            active = active[estimate[0] >= self.tolerance / 10]
+            active = active[estimate[0] >= self.settled]
         if active.numel():  # still moving after the last step: measure where they ended
             logit, grad = self._gradient(x[:, active], cond)
             grad_norm[:, active] = grad.norm(dim=-1)
