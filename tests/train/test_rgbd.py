@@ -90,6 +90,44 @@ def test_part_aware_cloud_sampling_snaps_hands_to_the_registration(cloud_frames)
     assert float(plain.weights.min()) == 1.0
 
 
+def test_cloud_batches_carry_anchors_and_their_starts_reach_the_surface(cloud_frames, anny_body):
+    """Every sampled cloud point's anchor is its nearest registration vertex; the RGB-D step
+    with registration starts (free points without an anchor: the part-aware search) gives the
+    same surface loss as the plain search and gradients that reach the fields."""
+    import torch
+
+    from xavatar.model.avatar import XAvatar
+    from xavatar.train import losses as L
+    from xavatar.train.trainer import TrainStep
+
+    rng = np.random.default_rng(1)
+    frames = cloud_frames[:2]
+    batch = sample_cloud_batch(frames, 300, rng, part_aware=True)
+    batch.free = torch.from_numpy(np.stack([f.points[:40] for f in frames]) + 0.05)
+    for b, f in enumerate(frames):
+        nearest = f.registration.kdtree.query(batch.points[b].numpy())[1]
+        reg = np.asarray(f.registration.vertices)
+        d_anchor = np.linalg.norm(reg[batch.anchors[b].numpy()] - batch.points[b].numpy(), axis=1)
+        d_best = np.linalg.norm(reg[nearest] - batch.points[b].numpy(), axis=1)
+        assert np.allclose(d_anchor, d_best, atol=1e-6)
+    config = rgbd_config()
+    torch.manual_seed(0)
+    avatar = XAvatar(config.model, anny_body)
+    cond = torch.stack([f.cond for f in frames])
+    tfs = torch.stack([f.tfs for f in frames])
+    terms = {}
+    for starts in (False, True):
+        config.train.registration_starts = starts
+        step = TrainStep(avatar, L.BodyPriors(anny_body), config.train)
+        terms[starts] = step(batch, cond, tfs, 0)
+    assert torch.isclose(terms[True]["sdf"], terms[False]["sdf"], rtol=0.05)
+    assert torch.isfinite(terms[True]["free"])
+    avatar.zero_grad()
+    terms[True]["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in avatar.parameters() if p.grad is not None)
+    assert float(avatar.shape_net.layers[-1].bias.grad.abs().sum()) > 0
+
+
 @pytest.mark.slow
 def test_short_rgbd_training_lowers_loss_and_held_out_surface_error(tiny_subject, tmp_path):
     out = tmp_path / "run"

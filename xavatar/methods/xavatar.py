@@ -61,10 +61,11 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     λ 0.1, no bone occupancy loss; on-surface samples only."""
     cfg = copy_config(base)
     cfg.model = replace(cfg.model, geometry="sdf")
+    # registration starts stay off in RGB-D mode until they are measured there (issue 12)
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
-        eikonal_points=eikonal_points, free_points=free_points,
+        eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
     )  # fmt: skip
     return cfg
 
