@@ -32,12 +32,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xavatar.body.parts import GROUP_OF_PART, PartLabel
+from xavatar.body.parts import PartLabel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.synth.config import SynthConfig
 from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
-from xavatar.model.avatar import _part_boxes
+from xavatar.model.avatar import XAvatar, _part_boxes
 from xavatar.model.config import ModelConfig
 from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.skinning import MLPSkinningField, VoxelSkinningField
@@ -88,13 +88,6 @@ def fit_mlp(field: MLPSkinningField, body, steps: int, rng) -> None:
             print(f"  mlp skinning fit step {step}: mse {loss.item():.2e}")
 
 
-def groups_of(labels: torch.Tensor, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-    out: dict[str, list] = {}
-    for lab in torch.unique(labels[idx]).tolist():
-        out.setdefault(GROUP_OF_PART[PartLabel(lab)], []).append(idx[labels[idx] == lab])
-    return {g: torch.cat(v) for g, v in out.items()}
-
-
 def oracle_pick(cand, conv, xc_true):
     """The converged candidate closest to the truth per point: (B, n, 3), converged (B, n)."""
     err = (cand - xc_true[None, :, None]).norm(dim=-1)
@@ -116,7 +109,7 @@ def run_faithful(deformer, body, t) -> tuple[torch.Tensor, torch.Tensor, float]:
     xc = xd.new_zeros(b, n, 3)
     ok = torch.zeros(b, n, dtype=torch.bool)
     start = time.perf_counter()
-    for g, idx in groups_of(t["labels"], torch.arange(n)).items():
+    for g, idx in XAvatar._init_groups(torch.arange(n), t["labels"]).items():
         cand, conv, _ = deformer.search(xd[:, idx], tfs, body.bone_groups[g])
         xc[:, idx], ok[:, idx] = oracle_pick(cand, conv, t["xc"][idx])
     return xc, ok, time.perf_counter() - start
@@ -133,7 +126,7 @@ def run_fast(deformer, body, t) -> tuple[torch.Tensor, torch.Tensor, float, floa
     cand, conv, _ = deformer.search_from(xd, tfs, starts[:, :, None])
     xc, ok = cand[:, :, 0], conv[:, :, 0]
     todo = (~ok).any(0).nonzero().squeeze(-1)
-    for g, idx in groups_of(t["labels"], todo).items():
+    for g, idx in XAvatar._init_groups(todo, t["labels"]).items():
         cand, conv, _ = deformer.search(xd[:, idx], tfs, body.bone_groups[g])
         xc[:, idx], ok[:, idx] = oracle_pick(cand, conv, t["xc"][idx])
     return xc, ok, time.perf_counter() - start, todo.numel() / n
