@@ -45,8 +45,9 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
         assert (out / "metrics" / f"{method}.json").exists()
     assert len(r["renders"]) == 2 and all((out / p).stat().st_size > 1000 for p in r["renders"])
     assert "s/it" in text and "cores" in text and r["timings"]["X-Avatar"]["train_steps"] == 4
-    assert {c["claim"] for c in r["claims"]} == {"X-Avatar beats SNARF on Hands CD",
-                                                  "X-Avatar beats SMPLX+D on All CD"}  # fmt: skip
+    assert {c["claim"] for c in r["claims"]} == {
+        f"X-Avatar beats SNARF on {p} CD" for p in ("All", "Hands", "Face")
+    } | {"X-Avatar beats SMPLX+D on All CD"}
     # a second run into the same folder refreshes it (the marker says it is ours)
     assert (out / MARKER).exists()
 

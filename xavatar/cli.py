@@ -170,8 +170,11 @@ def evaluate(
     body_model_dir: Path | None = None,
     samples: int = 10_000,
     force: bool = False,
+    views: int = 4,
+    image_size: int = 512,
 ) -> None:
-    """CD (mm), CD-MAX, NC and IoU (volumetric and bounding-box) for All / Hands / Face.
+    """CD (mm), CD-MAX, NC and IoU (volumetric and bounding-box) for All / Hands / Face, and
+    texture PSNR / SSIM from unshaded renders.
 
     Args:
         pred: predicted meshes, PRED/<Take>/NNNN_def.ply (as xavatar animate writes them).
@@ -182,15 +185,20 @@ def evaluate(
         body_model_dir: SMPL-X model folder (smplx subjects; for part labels).
         samples: surface samples per mesh (≥ 1).
         force: overwrite an existing --json file and its .npz.
+        views: unshaded views per frame for the texture metrics (PSNR, SSIM over the union of
+            both silhouettes; face and hand crops); 0 skips them.
+        image_size: side (pixels) of those views.
     """
     from xavatar.eval.evaluate import evaluate as run_evaluation
 
-    r = run_evaluation(pred, gt, split, json, body_model_dir, samples, force)
+    r = run_evaluation(pred, gt, split, json, body_model_dir, samples, force, views, image_size)
     m = r["mean"]
     for part in ("all", "hands", "face"):
-        log.info("%-5s CD %.2f mm  CD-MAX %.2f mm  NC %.3f  IoU(vol) %.3f  IoU(bbox) %.3f", part,
-                 m[f"{part}/cd"], m[f"{part}/cd_max"], m[f"{part}/nc"], m[f"{part}/iou_volume"],
-                 m[f"{part}/iou_bbox"])  # fmt: skip
+        texture = (f"  PSNR {m[f'{part}/psnr']:.2f} dB  SSIM {m[f'{part}/ssim']:.3f}"
+                   if views else "")  # fmt: skip
+        log.info("%-5s CD %.2f mm  CD-MAX %.2f mm  NC %.3f  IoU(vol) %.3f  IoU(bbox) %.3f%s",
+                 part, m[f"{part}/cd"], m[f"{part}/cd_max"], m[f"{part}/nc"],
+                 m[f"{part}/iou_volume"], m[f"{part}/iou_bbox"], texture)  # fmt: skip
 
 
 def view(

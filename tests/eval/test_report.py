@@ -29,6 +29,9 @@ def test_claims_and_written_report(tmp_path):
     means["X-Avatar"]["all/cd"] = 5.0  # loses to SMPLX+D's 2.0
     c = {x["claim"]: x for x in claims(means)}
     assert c["X-Avatar beats SNARF on Hands CD"]["holds"]
+    assert c["X-Avatar beats SNARF on Face CD"]["holds"]
+    assert not c["X-Avatar beats SNARF on All CD"]["holds"]  # 5.0 vs SNARF's 1.0
+    assert len(c) == 4
     assert not c["X-Avatar beats SMPLX+D on All CD"]["holds"]
     results = {"title": "t", "subject": "s", "frames": 3, "settings": "x", "means": means,
                "timings": {"X-Avatar": {"train_steps": 5, "train_s_per_it": 1.25}},

@@ -14,8 +14,9 @@ import numpy as np
 import torch
 import trimesh
 
-from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.data.xhumans import Subject, read_atlas_pkl, read_scan_pkl
 from xavatar.errors import DataError, XAvatarError
+from xavatar.eval.images import IMAGE_METRICS, IMAGE_PARTS, frame_image_metrics
 from xavatar.eval.metrics import METRICS, PARTS, frame_metrics, nanmean
 from xavatar.io import check_writable_dir
 from xavatar.progress import Progress
@@ -82,13 +83,22 @@ def evaluate(
     body_model_dir: str | Path | None = None,
     samples: int = 10_000,
     force: bool = False,
+    views: int = 4,
+    image_size: int = 512,
 ) -> dict:
     """Per-frame and mean metrics; writes ``json_path`` (means + per frame) and, beside it,
-    ``<json>.npz`` with the per-frame arrays."""
+    ``<json>.npz`` with the per-frame arrays.
+
+    ``views`` > 0 adds the texture metrics of :mod:`xavatar.eval.images` (``<part>/psnr``,
+    ``<part>/ssim``) from that many ``image_size``² unshaded views per frame; 0 skips them."""
     from xavatar.data.subject_body import open_subject_body
 
     if samples < 1:
         raise XAvatarError(f"--samples must be ≥ 1 (surface samples per mesh), got {samples}")
+    if views < 0 or (views and image_size < 32):
+        raise XAvatarError(
+            f"--views must be ≥ 0 and --image-size ≥ 32, got {views} and {image_size}"
+        )
     pred = Path(pred)
     if not pred.is_dir():
         raise XAvatarError(f"--pred {pred} is not a folder")
@@ -122,10 +132,17 @@ def evaluate(
                     f"{reg_file}: {len(reg)} vertices, the body model has {len(labels)}"
                 )
             m = frame_metrics(pm, gm, reg, labels, samples=samples, seed=frame)
+            if views:
+                atlas = take.atlas_file(frame)
+                atlas = read_atlas_pkl(atlas) if atlas.exists() and scan.uvs is not None else None
+                m.update(frame_image_metrics(pm, gm, atlas, scan.uvs, reg, labels, views,
+                                             image_size))  # fmt: skip
             rows.append({"take": take.name, "frame": frame, **m})
             bar.update(1)
     bar.close()
     keys = [f"{p}/{m}" for p in PARTS for m in METRICS]
+    if views:
+        keys += [f"{p}/{m}" for p in IMAGE_PARTS for m in IMAGE_METRICS]
     mean = {k: nanmean([r[k] for r in rows]) for k in keys}
     result = {"split": split, "frames": len(rows), "mean": mean, "per_frame": rows}
     if json_path is not None:

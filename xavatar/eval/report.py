@@ -111,7 +111,9 @@ def _html_table(header: list[str], rows: list[list[str]]) -> str:
 
 #: The paper's headline orderings of the scan comparison (seed Tab. 7): (baseline, metric, text).
 SCAN_CLAIMS = (
+    ("SNARF", "all/cd", "X-Avatar beats SNARF on All CD"),
     ("SNARF", "hands/cd", "X-Avatar beats SNARF on Hands CD"),
+    ("SNARF", "face/cd", "X-Avatar beats SNARF on Face CD"),
     ("SMPLX+D", "all/cd", "X-Avatar beats SMPLX+D on All CD"),
 )
 #: ... and of the RGB-D comparison (seed Tab. 9: 4.48 / 4.85 vs PINA's 4.78 / 7.37 mm).

@@ -62,9 +62,20 @@ class BodySDFPrior(nn.Module):
         tmp.replace(cache)
 
     def distance(self, xc: Tensor) -> Tensor:
-        """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…)."""
+        """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…).
+
+        The grids cover the body's box plus a margin; outside it the distance is the value at
+        the nearest box point plus the distance to the box (capped at TRUNCATION) — an upper
+        bound that keeps growing away from the body, so that ``support`` holds everywhere (a
+        border-clamped lookup would read the margin's few centimetres at any distance)."""
         shape = xc.shape[:-1]
-        return self.grids.interpolate(list(self.sdf), xc.reshape(-1, 3)).reshape(shape)
+        flat = xc.reshape(-1, 3)
+        d = self.grids.interpolate(list(self.sdf), flat)[:, 0]
+        lo, hi = self.grids.box_min[0], self.grids.box_max[0]
+        gap = (flat - torch.minimum(torch.maximum(flat, lo), hi)).square().sum(-1)
+        # clamp before the root: a zero gap (inside the box) then has a zero, not NaN, gradient
+        beyond = (d + gap.clamp_min(1e-12).sqrt()).clamp_max(TRUNCATION)
+        return torch.where(gap > 0, beyond, d).reshape(shape)
 
     def forward(self, logit: Tensor, xc: Tensor) -> Tensor:
         """Residual logits (…) at xc (…, 3) → prior + residual, and with ``self.support`` (m)

@@ -1,0 +1,61 @@
+"""The body-SDF prior of the quick presets: its distance stays a bound on the true distance
+outside the grids' box, so that the support limit holds at any distance from the body."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from xavatar.methods import get_method
+from xavatar.model.avatar import XAvatar
+from xavatar.model.prior import TRUNCATION
+
+
+@pytest.fixture(scope="module")
+def prior(anny_body):
+    return XAvatar(get_method("xavatar").config("quick").model, anny_body).prior
+
+
+def test_distance_outside_the_grid_box_bounds_the_true_distance(prior, anny_body):
+    """Along rays leaving the body's box (behind the hips, beside a hand, above the head) the
+    prior's distance is ≥ the true distance (up to the grid's error) and ≤ the true distance
+    plus twice the gap to the box (triangle inequality: d(x) ≥ d(p) − |x − p| at the box point
+    p), grows with the distance, and reads TRUNCATION far out.  A border-clamped lookup read
+    the box margin's few centimetres everywhere out there."""
+    cano = anny_body.canonical_vertices.detach().numpy()
+    mesh = trimesh.Trimesh(cano, anny_body.faces.numpy(), process=False)
+    tree = cKDTree(np.concatenate([mesh.sample(200_000, seed=0), cano]))
+    lo, hi = prior.grids.box_min[0].numpy(), prior.grids.box_max[0].numpy()
+    hips = cano[np.argmin(np.abs(cano[:, 1] - np.median(cano[:, 1])))]
+    starts = [hips * [1, 1, 0] + [0, 0, cano[:, 2].min()],
+              cano[cano[:, 0].argmax()], cano[cano[:, 1].argmax()]]  # fmt: skip
+    dirs = [np.array([0, 0, -1.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])]
+    for start, d in zip(starts, dirs, strict=True):
+        t = np.linspace(0.0, 0.6, 61)[:, None]
+        pts = (start + t * d).astype(np.float32)
+        with torch.no_grad():
+            got = prior.distance(torch.from_numpy(pts)).numpy()
+        true = np.minimum(tree.query(pts)[0], TRUNCATION)
+        gap = np.linalg.norm(pts - np.clip(pts, lo, hi), axis=-1)
+        out = gap > 0
+        assert out.sum() > 30  # most of each ray lies outside the box
+        assert (got[out] >= true[out] - 0.004).all(), (got - true)[out].min()
+        assert (got[out] <= true[out] + 2 * gap[out] + 0.004).all()
+        assert (np.diff(got[out]) >= -1e-6).all()  # moving away never reads closer
+        assert got[-1] == pytest.approx(TRUNCATION)
+        assert got[out].max() > 0.2  # far beyond the margin (box pad 5 cm)
+
+
+def test_distance_gradient_is_finite_inside_and_outside_the_box(prior):
+    """The normals and the second-order training losses differentiate the prior: the gradient
+    is finite everywhere (the box-gap root is taken of a clamped square) and, outside the box
+    and below the truncation, has the unit-ish norm of a distance."""
+    lo, hi = prior.grids.box_min[0], prior.grids.box_max[0]
+    centre = (lo + hi) / 2
+    inside = centre + torch.tensor([0.0, 0.0, 0.05])
+    outside = torch.stack([lo[0] * 0 + centre[0], centre[1], lo[2] - 0.03])
+    x = torch.stack([inside, outside]).requires_grad_(True)
+    g = torch.autograd.grad(prior.distance(x).sum(), x)[0]
+    assert torch.isfinite(g).all()
+    assert 0.5 < g[1].norm() < 2.5, g[1]
