@@ -7,7 +7,7 @@ import trimesh
 from tests.conftest import small_config
 from xavatar.animate.animator import animate
 from xavatar.cli import main
-from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.data.xhumans import Subject, colored_scan, read_scan_pkl
 from xavatar.errors import DataError
 from xavatar.eval.evaluate import evaluate
 from xavatar.methods import get_method
@@ -42,12 +42,15 @@ def test_evaluate_ground_truth_against_itself_and_mismatched_frames(tiny_subject
     pred = tmp_path / "pred"
     for take in subject.takes["test"]:
         (pred / take.name).mkdir(parents=True)
-        for k, f in enumerate(take.frames):
-            scan = read_scan_pkl(take.mesh_file(f))
-            trimesh.Trimesh(scan.vertices, scan.faces).export(pred / take.name / f"{k:04d}_def.ply")
-    r = evaluate(pred, tiny_subject, "test", tmp_path / "m.json", samples=2000)
+        for k, f in enumerate(take.frames):  # the scans with their atlas baked into vertices
+            colored_scan(take, f).export(pred / take.name / f"{k:04d}_def.ply")
+    r = evaluate(pred, tiny_subject, "test", tmp_path / "m.json", samples=2000, image_size=256)
     assert r["frames"] == sum(len(t.frames) for t in subject.takes["test"])
     assert r["mean"]["all/cd"] < 0.5 and r["mean"]["hands/cd"] < 0.5 and r["mean"]["face/nc"] > 0.95
+    # the texture renders compare like with like (the scan's UV seams kept apart): vertex
+    # colours vs the atlas differ only between vertices
+    assert r["mean"]["all/psnr"] > 20 and r["mean"]["all/ssim"] > 0.8, r["mean"]
+    assert r["mean"]["face/psnr"] > 20 and r["mean"]["hands/psnr_overlap"] > 20
     assert json.loads((tmp_path / "m.json").read_text())["frames"] == r["frames"]
     assert np.load(tmp_path / "m.npz")["all_cd"].shape == (r["frames"],)
     (pred / subject.takes["test"][0].name / "0000_def.ply").unlink()

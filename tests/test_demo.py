@@ -16,7 +16,7 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
     out = tmp_path / "demo"
     settings = DemoSettings(
         SynthConfig(train_takes=1, test_takes=1, frames=3, test_frames=2, atlas_size=128),
-        steps=4, resolution=96, samples=2000, renders=2,
+        steps=4, resolution=96, samples=2000, renders=2, image_size=128,
         overrides={"train.points_per_frame": 400, "train.val_points": 300,
                    "train.normal_points": 20, "train.color_points": 60},
     )  # fmt: skip
@@ -43,7 +43,12 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
     for method in ("smplx-d", "snarf", "xavatar"):
         assert len(list((out / "pred" / method / "Take1").glob("*_def.ply"))) == 2
         assert (out / "metrics" / f"{method}.json").exists()
-    assert len(r["renders"]) == 2 and all((out / p).stat().st_size > 1000 for p in r["renders"])
+    # two frames side by side, each with its face and hand close-ups
+    assert len(r["renders"]) == 4 and all((out / p).stat().st_size > 1000 for p in r["renders"])
+    assert sum(p.endswith("_face_hand.png") for p in r["renders"]) == 2
+    for method in ("SMPLX+D", "SNARF", "X-Avatar"):  # texture metrics for every method
+        m = r["means"][method]
+        assert 0 < m["all/psnr"] < 100 and -1 <= m["face/ssim"] <= 1
     assert "s/it" in text and "cores" in text and r["timings"]["X-Avatar"]["train_steps"] == 4
     assert {c["claim"] for c in r["claims"]} == {
         f"X-Avatar beats SNARF on {p} CD" for p in ("All", "Hands", "Face")

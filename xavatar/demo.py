@@ -58,6 +58,10 @@ class DemoSettings:
     """Marching-cubes resolution of the animated meshes."""
     samples: int = 10_000
     """Surface samples per mesh in the metrics."""
+    views: int = 4
+    """Unshaded views per test frame of the texture metrics (PSNR, SSIM)."""
+    image_size: int = 512
+    """Side (pixels) of those views."""
     renders: int = 2
     """Test frames rendered side by side with the ground truth."""
     overrides: dict = field(default_factory=dict)
@@ -79,12 +83,10 @@ DEMO_PRESETS = {
         SynthConfig(frames=16, test_frames=6, skirt=True),
         steps=135,
         resolution=192,
-        overrides={"train.points_per_frame": 1000, "train.rgb_start": 75},
+        overrides={"train.points_per_frame": 1000, "train.rgb_start": 30},
     ),
-    # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames)
-    "default": DemoSettings(
-        SynthConfig(skirt=True), steps=400, resolution=256, overrides={"train.rgb_start": 150}
-    ),
+    # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames), the quick preset
+    "default": DemoSettings(SynthConfig(skirt=True), steps=400, resolution=256),
 }
 
 
@@ -95,7 +97,9 @@ RGBD_DEMO_PRESETS = {
     name: replace(
         p,
         synth=replace(p.synth, rgbd=True, image_scale=0.5 if name == "quick" else 1.0),
-        overrides={k: v for k, v in p.overrides.items() if k != "train.points_per_frame"},
+        # the colour schedule of the scan demo before issue 11, until measured in RGB-D mode
+        overrides={**{k: v for k, v in p.overrides.items() if k != "train.points_per_frame"},
+                   "train.rgb_start": {"quick": 75, "default": 150}[name]},
         rgbd=True,
     )  # fmt: skip
     for name, p in DEMO_PRESETS.items()
@@ -170,6 +174,27 @@ def _render_row(gt_take, frame: int, pred_files: dict[str, Path], path: Path) ->
     iio.imwrite(path, np.concatenate(images, axis=1))
 
 
+def _render_crops(gt_take, frame: int, pred_files: dict[str, Path], labels: np.ndarray,
+                  path: Path) -> None:  # fmt: skip
+    """Face and right-hand close-ups of one frame, unshaded (what the texture metrics see):
+    the scan from its atlas, then each method's vertex colours."""
+    import imageio.v3 as iio
+    import trimesh
+
+    from xavatar.data.xhumans import read_atlas_pkl, read_scan_pkl
+    from xavatar.eval.images import crop_sheet
+
+    scan = read_scan_pkl(gt_take.mesh_file(frame))
+    atlas_file = gt_take.atlas_file(frame)
+    atlas = read_atlas_pkl(atlas_file) if atlas_file.exists() else None
+    gt = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    reg = np.asarray(trimesh.load(gt_take.registration_ply(frame), process=False).vertices)
+    tiles = [("ground truth", gt, atlas, scan.uvs)]
+    tiles += [(name, trimesh.load(p, process=False, force="mesh"), None, None)
+              for name, p in pred_files.items()]  # fmt: skip
+    iio.imwrite(path, crop_sheet(tiles, reg, labels))
+
+
 def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool = False) -> dict:
     """Run every stage; returns the results dict also written to ``results.json``."""
     from xavatar.animate.animator import animate
@@ -242,10 +267,15 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
             "test",
             out / "metrics" / f"{key}.json",
             samples=settings.samples,
+            views=settings.views,
+            image_size=settings.image_size,
         )
         means[name] = r["mean"]
 
     announce("rendering test frames beside the ground truth")
+    from xavatar.data.subject_body import open_subject_body
+
+    labels = open_subject_body(subject, None, None).part_labels.numpy()
     renders = []
     (out / "renders").mkdir(exist_ok=True)
     picks = [(t, t.frames[0]) for t in test_takes][: settings.renders]
@@ -259,6 +289,10 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
         rel = f"renders/{take.name}_{frame:05d}.png"
         _render_row(take, frame, files, out / rel)
         renders.append(rel)
+        if take.registration_ply(frame).exists():
+            crops = f"renders/{take.name}_{frame:05d}_face_hand.png"
+            _render_crops(take, frame, files, labels, out / crops)
+            renders.append(crops)
 
     announce("writing the report")
     title = ("xavatar demo --rgbd: X-Avatar vs PINA from one RGB-D view per frame"

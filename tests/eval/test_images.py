@@ -78,6 +78,9 @@ def test_frame_metrics_rank_a_faithful_texture_above_a_blur_and_a_shift(striped_
         assert score[worse]["all/ssim"] < score["faithful"]["all/ssim"] - 0.15
         assert score[worse]["face/psnr"] < score["faithful"]["face/psnr"]
     assert math.isnan(score["faithful"]["hands/psnr"])
+    # the overlap PSNR measures texture alone: the blur loses on it, the moved copy much less
+    assert score["blur"]["all/psnr_overlap"] < score["faithful"]["all/psnr_overlap"] - 5
+    assert score["moved"]["all/psnr_overlap"] > score["moved"]["all/psnr"] + 3
 
 
 def test_evaluation_cameras_frame_the_box_from_every_side():

@@ -47,3 +47,18 @@ def test_identical_meshes_are_perfect():
     gt = _sphere(0.3)
     m = frame_metrics(gt, gt.copy(), None, None, samples=3000, iou_points=20_000)
     assert m["all/cd"] < 0.01 and m["all/nc"] > 0.999 and m["all/iou_volume"] > 0.999
+
+
+def test_face_metrics_use_the_official_face_label_only():
+    """The official evaluator's face set is its ``face`` label list: samples nearest to
+    eyes/mouth vertices are not face samples (all-eyes/mouth labels leave the face empty)."""
+    gt = trimesh.creation.box(extents=(1, 1, 1))
+    pred = gt.copy()
+    pred.apply_translation((0.01, 0, 0))
+    reg = np.random.default_rng(0).uniform(-0.5, 0.5, (500, 3))
+    eyes = frame_metrics(pred, gt, reg, np.full(len(reg), int(PartLabel.EYES_MOUTH)),
+                         samples=1000, iou_points=1000)  # fmt: skip
+    assert np.isnan(eyes["face/cd"])
+    face = frame_metrics(pred, gt, reg, np.full(len(reg), int(PartLabel.FACE)), samples=1000,
+                         iou_points=1000)  # fmt: skip
+    assert face["face/cd"] == pytest.approx(face["all/cd"], rel=1e-6)

@@ -16,7 +16,7 @@ def test_table_layout_and_best_cells():
     means["SNARF"]["face/cd"] = float("nan")
     header, rows = metric_table(means)
     assert len(header) == 1 + 4 * 3 and header[1] == "CD (mm) ↓ All"
-    assert header[-1] == "IoU ↑ Face"
+    assert header[-1] == "IoU (bbox) ↑ Face"
     assert [r[0] for r in rows] == ["SMPLX+D", "SNARF", "X-Avatar"]
     xa = rows[2]
     assert xa[1] == "**0.00**"  # lowest CD is best
@@ -45,3 +45,22 @@ def test_claims_and_written_report(tmp_path):
             if not math.isnan(v):
                 assert f"{v:.{digits}f}" in text and f"{v:.{digits}f}" in html
     assert "does NOT hold" in text and "1.25" in text and "renders/a.png" in html
+
+
+def test_texture_table_marks_the_highest_psnr_and_ssim():
+    from xavatar.eval.report import texture_table
+
+    means = {"SMPLX+D": _means(0.0), "X-Avatar": _means(0.0)}
+    assert texture_table(means) is None  # geometry only: no table
+    for name, base in (("SMPLX+D", 20.0), ("X-Avatar", 18.0)):
+        for i, part in enumerate(("all", "hands", "face")):
+            means[name][f"{part}/psnr"] = base + i
+            means[name][f"{part}/ssim"] = 0.5 + 0.1 * i if name == "X-Avatar" else 0.4
+    means["X-Avatar"]["hands/psnr"] = float("nan")
+    header, rows = texture_table(means)
+    assert header == ["Method"] + [f"{t} {p}" for t in ("PSNR (dB) ↑", "SSIM ↑", "PSNR overlap ↑")
+                                   for p in ("All", "Hands", "Face")]  # fmt: skip
+    assert rows[0][1] == "**20.00**" and rows[1][1] == "18.00"  # PSNR: SMPLX+D best
+    assert rows[1][2] == "n/a" and rows[0][2] == "**21.00**"
+    assert rows[1][4] == "**0.500**" and rows[0][4] == "0.400"  # SSIM: X-Avatar best
+    assert rows[0][7] == "n/a"  # no overlap PSNR in these means

@@ -48,7 +48,9 @@ def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
     at Adam 1e-4 and 12,000 points of one frame, free-space carving only in quick."""
     for preset in ("quick", "paper"):
         scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
-        assert rgbd["model"] == {**scan["model"], "geometry": "sdf"}
+        # the texture feature grid stays off in RGB-D mode until it is measured there
+        assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0}
+        assert rgbd["train"]["lambda_tv"] == 0
         t = rgbd["train"]
         assert (t["lambda_bone"], t["lambda_normal"], t["lambda_eikonal"]) == (0, 0.1, 0.5)
     paper = _resolved("xavatar", "paper-rgbd")["train"]
@@ -75,7 +77,7 @@ def test_presets_are_fresh_copies_and_fields_are_settable():
     a = get_method("xavatar").config("quick")
     set_fields(a, {"train.lambda_tv": 0.3, "model.broyden_steps": 5})
     b = get_method("xavatar").config("quick")
-    assert a.train.lambda_tv == 0.3 and b.train.lambda_tv == 0.0 and b.model.broyden_steps == 30
+    assert a.train.lambda_tv == 0.3 and b.train.lambda_tv == 0.1 and b.model.broyden_steps == 30
     with pytest.raises(XAvatarError, match="unknown setting 'train.nope'"):
         set_fields(a, {"train.nope": 1})
     assert set_fields(a, {"train.nope": 1, "train.lr": 0.1}, strict=False) == ["train.lr"]

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from xavatar.body import PartLabel
 from xavatar.data.xhumans import Subject
@@ -32,3 +33,37 @@ def test_sampled_points_have_the_right_labels_and_box(tiny_subject, anny_body):
     hands = np.isin(labels, (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND))
     assert hands.sum() == c["left_hand"] + c["right_hand"]
     assert 0.05 < occ.mean() < 0.7  # near-surface samples are split inside / outside
+    # colour samples: from the textured-surface pool, part-weighted (face + eyes/mouth 35 %)
+    *_, surface, colors, normals = sample_frame(frame, 200, 0.01, rng, True, 10, 400)
+    assert surface.shape == (410, 3) and colors.shape == (410, 3) and normals.shape == (410, 3)
+    pool_pts, pool_colors, pool_labels = frame.color_pool
+    tree = cKDTree(pool_pts)
+    dist, idx = tree.query(surface[10:])
+    assert dist.max() < 1e-6  # pool points, with their pool colours
+    assert np.allclose(colors[10:], pool_colors[idx])
+    face = np.isin(pool_labels[idx], (PartLabel.FACE, PartLabel.EYES_MOUTH)).mean()
+    assert 0.3 < face < 0.4, face
+    pool_face = np.isin(pool_labels, (PartLabel.FACE, PartLabel.EYES_MOUTH)).mean()
+    assert pool_face < 0.15  # far more than their share of the surface
+
+
+def test_surface_color_pool_reads_the_atlas_between_vertices():
+    """Two triangles of a unit square, UVs = (x, y), an atlas whose red channel ramps with u
+    and green with v: area-uniform samples get the atlas colour at their own position (not
+    the corner vertices'), and cover the square evenly."""
+    import trimesh
+
+    from xavatar.train.data import surface_color_pool
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+    uvs = v[:, :2].astype(np.float32)
+    ramp = np.linspace(0, 255, 256)
+    atlas = np.zeros((256, 256, 3), np.uint8)
+    atlas[..., 0] = np.round(ramp)[None, :]  # red = u (columns)
+    atlas[..., 1] = np.round(ramp)[::-1, None]  # green = v (row 0 is v = 1)
+    pts, colors = surface_color_pool(mesh, uvs, atlas, 4000, seed=0)
+    assert pts.shape == (4000, 3) and colors.shape == (4000, 3)
+    assert np.abs(colors[:, 0] - pts[:, 0]).max() < 0.01
+    assert np.abs(colors[:, 1] - pts[:, 1]).max() < 0.01
+    assert abs((pts[:, 0] < 0.5).mean() - 0.5) < 0.05

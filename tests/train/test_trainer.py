@@ -47,8 +47,12 @@ def test_resume_continues_exactly(tiny_subject, tmp_path):
     assert s["start_step"] == 2 and load_run(tmp_path / "resumed")[0].step == 4
     straight, resumed = (_rows(tmp_path / n / "log.csv") for n in ("straight", "resumed"))
     assert [int(r["step"]) for r in resumed] == [0, 1, 2, 3]
+    # equal up to float rounding: two fits in one process can differ in the last logged digit
+    # (BLAS kernels that depend on memory alignment), while a resume that lost any state
+    # (RNG, optimiser moments, schedule) draws other samples and differs at the 1e-2 level
     for a, b in zip(straight, resumed, strict=True):
-        assert a["total"] == b["total"] and a["occ"] == b["occ"], (a, b)
+        for key in ("total", "occ"):
+            assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-5, abs=2e-6), (a, b)
     assert read_run_record(tmp_path / "resumed").config["train"]["steps"] == 4
     with pytest.raises(XAvatarError, match="not empty"):
         XAVATAR.fit(tiny_subject, tmp_path / "resumed", config)

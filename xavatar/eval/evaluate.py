@@ -135,7 +135,9 @@ def evaluate(
             if views:
                 atlas = take.atlas_file(frame)
                 atlas = read_atlas_pkl(atlas) if atlas.exists() and scan.uvs is not None else None
-                m.update(frame_image_metrics(pm, gm, atlas, scan.uvs, reg, labels, views,
+                # unprocessed: the scan's UV seams split vertices that processing would merge
+                textured = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+                m.update(frame_image_metrics(pm, textured, atlas, scan.uvs, reg, labels, views,
                                              image_size))  # fmt: skip
             rows.append({"take": take.name, "frame": frame, **m})
             bar.update(1)

@@ -8,7 +8,9 @@ cameras on a horizontal circle around the scan (front first), looking at its cen
   one of them covers compares a colour with the black background, so silhouette errors
   count too);
 * **SSIM** (scikit-image, 7-pixel window, over the colour channels), its map averaged over
-  the same pixels.
+  the same pixels;
+* **PSNR overlap**: PSNR over the pixels both silhouettes cover — the texture alone, where
+  the union PSNR also counts every silhouette error against the background.
 
 ``hands`` and ``face`` are the same measures in crops around the projections of the frame's
 registration vertices of those parts (padded 15 %; a crop under 16 pixels a side, or outside
@@ -27,7 +29,7 @@ from xavatar.body.parts import PartLabel
 from xavatar.render.camera import Camera, look_at
 from xavatar.render.raycast import render_mesh
 
-IMAGE_METRICS = ("psnr", "ssim")
+IMAGE_METRICS = ("psnr", "ssim", "psnr_overlap")
 IMAGE_PARTS = ("all", "hands", "face")
 #: Smallest crop side (pixels) that is measured (SSIM needs 7; fewer pixels say little).
 MIN_CROP = 16
@@ -107,8 +109,12 @@ def frame_image_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, gt_atlas: np
                         size: int = 512) -> dict[str, float]:  # fmt: skip
     """PSNR and SSIM of one frame (keys ``<part>/psnr``, ``<part>/ssim``), means over the
     views.  ``gt`` is rendered from ``gt_atlas`` at ``gt_uvs`` when both are given, else from
-    its vertex colours; ``registration`` (V, 3) and its vertex ``labels`` (V,) place the
-    hand and face crops (without them those are NaN)."""
+    its vertex colours (its vertices must be those the uvs belong to: load it with
+    ``process=False``, or merged seam vertices scramble the texture); ``registration`` (V, 3)
+    and its vertex ``labels`` (V,) place the hand and face crops (without them those are
+    NaN)."""
+    if gt_uvs is not None and len(gt_uvs) != len(gt.vertices):
+        raise ValueError(f"{len(gt_uvs)} uvs for {len(gt.vertices)} scan vertices")
     cams = evaluation_cameras(gt.bounds, views, size)
     parts: dict[str, list[np.ndarray]] = {"hands": [], "face": []}
     if registration is not None and labels is not None:
@@ -119,9 +125,10 @@ def frame_image_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, gt_atlas: np
     for cam in cams:
         a = render_albedo(pred, cam)
         b = render_albedo(gt, cam, gt_atlas, gt_uvs)
-        union = a.mask | b.mask
+        union, overlap = a.mask | b.mask, a.mask & b.mask
         scores["all/psnr"].append(masked_psnr(a.color, b.color, union))
         scores["all/ssim"].append(masked_ssim(a.color, b.color, union))
+        scores["all/psnr_overlap"].append(masked_psnr(a.color, b.color, overlap))
         for part, point_sets in parts.items():
             for pts in point_sets:
                 crop = part_crop(cam, pts)
@@ -130,9 +137,39 @@ def frame_image_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, gt_atlas: np
                 m = union[crop]
                 scores[f"{part}/psnr"].append(masked_psnr(a.color[crop], b.color[crop], m))
                 scores[f"{part}/ssim"].append(masked_ssim(a.color[crop], b.color[crop], m))
+                scores[f"{part}/psnr_overlap"].append(
+                    masked_psnr(a.color[crop], b.color[crop], overlap[crop])
+                )
     out = {}
     for k, v in scores.items():
         v = np.asarray(v, float)
         v = v[~np.isnan(v)]
         out[k] = float(np.mean(np.minimum(v, 100.0))) if len(v) else float("nan")
     return out
+
+
+def crop_sheet(tiles: list[tuple[str, trimesh.Trimesh, np.ndarray | None, np.ndarray | None]],
+               registration: np.ndarray, labels: np.ndarray, size: int = 1024,
+               tile: int = 192) -> np.ndarray:  # fmt: skip
+    """One image (uint8) of face and right-hand close-ups, a column per tile: (caption, mesh,
+    atlas or None, per-vertex uvs or None) — unshaded front views of ``size``² as the
+    texture metrics see them, each crop resized to ``tile``² (nearest pixel)."""
+    from PIL import Image, ImageDraw
+
+    cam = evaluation_cameras(tiles[0][1].bounds, 1, size)[0]
+    regions = [registration[np.isin(labels, (PartLabel.FACE, PartLabel.EYES_MOUTH))],
+               registration[labels == PartLabel.RIGHT_HAND]]  # fmt: skip
+    crops = [part_crop(cam, pts) for pts in regions]
+    columns = []
+    for caption, mesh, atlas, uvs in tiles:
+        color = render_albedo(mesh, cam, atlas, uvs).color
+        cells = []
+        for crop in crops:
+            img = np.zeros((tile, tile, 3), np.uint8)
+            if crop is not None:
+                img = np.asarray(Image.fromarray(color[crop]).resize((tile, tile), Image.NEAREST))
+            cells.append(img)
+        head = Image.new("RGB", (tile, 20), (255, 255, 255))
+        ImageDraw.Draw(head).text((4, 4), caption, fill=(0, 0, 0))
+        columns.append(np.concatenate([np.asarray(head), *cells], axis=0))
+    return np.concatenate(columns, axis=1)

@@ -10,7 +10,8 @@ Per frame, for All / Hands / Face:
   both bounding boxes (what the paper names IoU); ``iou_bbox`` — the official evaluator's
   axis-aligned bounding-box IoU, reported under its own name.
 
-Parts: samples of both meshes are labelled by their nearest registration vertex; hand (face)
+Parts: samples of both meshes are labelled by their nearest registration vertex (face: the
+official ``face`` label only, not ``eyes_mouth``); hand (face)
 metrics compare the hand (face) samples of one mesh against the **whole** other mesh, in both
 directions, like the official evaluator.  Hand IoU is the mean of left and right.
 """
@@ -24,6 +25,9 @@ from scipy.spatial import cKDTree
 from xavatar.body.parts import PartLabel
 
 PARTS = ("all", "hands", "face")
+#: The face set of the official evaluator: its ``face`` label list, which leaves out the
+#: ``eyes_mouth`` vertices (eye sockets, lips and mouth cavity; sampled separately in training).
+FACE_LABELS = (PartLabel.FACE,)
 METRICS = ("cd", "cd_max", "nc", "iou_volume", "iou_bbox")
 
 
@@ -118,7 +122,7 @@ def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.n
                                        iou_points // 4, rng) for h in hands])  # fmt: skip
         iou_b = nanmean([bbox_iou(pp[labels_p == h], gp[labels_g == h]) for h in hands])
         fill("hands", hp, hg, float(iou_v), float(iou_b))
-        face = (PartLabel.FACE, PartLabel.EYES_MOUTH)
+        face = FACE_LABELS
         fp, fg = np.isin(labels_p, face), np.isin(labels_g, face)
         region = registration[np.isin(registration_labels, face)]
         fill("face", fp, fg, volume_iou(pred, gt, region, iou_points // 4, rng),

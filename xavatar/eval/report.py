@@ -18,7 +18,7 @@ TABLE_METRICS = (
     ("cd", "CD (mm) ↓", True),
     ("cd_max", "CD-MAX (mm) ↓", True),
     ("nc", "NC ↑", False),
-    ("iou_volume", "IoU ↑", False),
+    ("iou_bbox", "IoU (bbox) ↑", False),
 )
 PART_TITLES = {"all": "All", "hands": "Hands", "face": "Face"}
 
@@ -83,12 +83,35 @@ def metric_table(means: dict[str, dict[str, float]]) -> tuple[list[str], list[li
     return header, rows
 
 
-def bbox_table(means: dict[str, dict[str, float]]) -> tuple[list[str], list[list[str]]]:
-    """The official evaluator's bounding-box IoU (not volumetric) per part."""
-    header = ["Method"] + [f"bbox-IoU {PART_TITLES[p]}" for p in PARTS]
-    rows = [
-        [m] + [_fmt(v.get(f"{p}/iou_bbox"), "iou_bbox") for p in PARTS] for m, v in means.items()
-    ]
+def volume_table(means: dict[str, dict[str, float]]) -> tuple[list[str], list[list[str]]]:
+    """Volumetric IoU (occupancy of uniform samples) per part, beside Tab. 7's bounding-box IoU."""
+    header = ["Method"] + [f"volumetric IoU {PART_TITLES[p]}" for p in PARTS]
+    rows = [[m] + [_fmt(v.get(f"{p}/iou_volume"), "iou_volume") for p in PARTS]
+            for m, v in means.items()]  # fmt: skip
+    return header, rows
+
+
+def texture_table(means: dict[str, dict[str, float]]) -> tuple[list[str], list[list[str]]] | None:
+    """PSNR (dB) and SSIM of unshaded renders (:mod:`xavatar.eval.images`) per part, the best
+    in bold; None when the run has no texture metrics."""
+    if not any("all/psnr" in v for v in means.values()):
+        return None
+    header, rows = ["Method"], []
+    metrics = (("psnr", "PSNR (dB) ↑"), ("ssim", "SSIM ↑"), ("psnr_overlap", "PSNR overlap ↑"))
+    for _, title in metrics:
+        header += [f"{title} {PART_TITLES[p]}" for p in PARTS]
+    for method, values in means.items():
+        row = [method]
+        for key, _ in metrics:
+            for part in PARTS:
+                full = f"{part}/{key}"
+                v = values.get(full)
+                cell = "n/a" if v is None or math.isnan(v) else (
+                    f"{v:.3f}" if key == "ssim" else f"{v:.2f}")  # fmt: skip
+                if method in _best(means, full, False) and len(means) > 1:
+                    cell = f"**{cell}**"
+                row.append(cell)
+        rows.append(row)
     return header, rows
 
 
@@ -152,7 +175,13 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
     out = Path(out)
     means = results["means"]
     header, rows = metric_table(means)
-    bheader, brows = bbox_table(means)
+    bheader, brows = volume_table(means)
+    texture = texture_table(means)
+    texture_text = ("Texture: the prediction and the ground-truth scan rendered unshaded from "
+                    "the same fixed cameras around each test frame; PSNR and SSIM over the union "
+                    "of both silhouettes (silhouette errors count), PSNR overlap over the pixels "
+                    "both cover (the texture alone); whole views and crops around the face and "
+                    "each hand.")  # fmt: skip
     timing_header = [
         "Method",
         "train steps",
@@ -200,11 +229,15 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         "",
         _md_table(header, rows),
         "",
-        "IoU is volumetric (occupancy of uniform samples). The official evaluator's "
-        "axis-aligned bounding-box IoU, for comparison with published numbers:",
+        "IoU is the official evaluator's axis-aligned bounding-box IoU (what the paper's "
+        "IoU column is). Volumetric IoU (occupancy of uniform samples in both boxes):",
         "",
         _md_table(bheader, brows),
         "",
+    ]
+    if texture:
+        md += [texture_text, "", _md_table(*texture), ""]
+    md += [
         "## The paper's orderings on this run",
         "",
     ]
@@ -252,8 +285,9 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         f"<p>Settings: {html.escape(str(results['settings']))}</p>"
         f"<h2>{html.escape(table_title)}</h2>"
         f"{_html_table(header, rows)}"
-        f"<p>IoU is volumetric. The official evaluator's bounding-box IoU:</p>"
+        f"<p>IoU is the official evaluator's bounding-box IoU. Volumetric IoU:</p>"
         f"{_html_table(bheader, brows)}"
+        f"{f'<p>{html.escape(texture_text)}</p>' + _html_table(*texture) if texture else ''}"
         f"<h2>The paper's orderings on this run</h2><ul>{items}</ul>"
         f"<h2>Timings</h2>{_html_table(timing_header, timing_rows)}"
         f"<p>Total demo time: {results['total_seconds']:.0f} s. Hardware: "

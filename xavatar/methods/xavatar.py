@@ -2,8 +2,9 @@
 expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
-for a 2-core CPU (smaller fields, a voxel skinning field, a body-SDF geometry prior, fewer
-points and steps, correspondence searches that start from the registration).  Each has an
+for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a body-SDF
+geometry prior, a texture feature grid, fewer points and steps, correspondence searches that
+start from the registration).  Each has an
 RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
@@ -25,6 +26,7 @@ QUICK = NeuralConfig(
         color_width=64,
         color_depth=3,
         color_skip=None,
+        color_grid_channels=4,
         skinning="voxel",
         geometry_prior="body",
         support_distance=0.2,
@@ -37,9 +39,10 @@ QUICK = NeuralConfig(
         points_per_frame=1500,
         uniform_fraction=0.25,
         uniform_pad=0.4,
-        rgb_start=150,
+        rgb_start=100,
         normal_points=100,
-        color_points=300,
+        color_points=1000,
+        lambda_tv=0.1,
         grad_clip=1.0,
         lr=2e-3,
         warmup_steps=30,
@@ -55,17 +58,23 @@ QUICK = NeuralConfig(
 
 
 def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per_batch: int,
-                eikonal_points: int, free_points: int = 0) -> NeuralConfig:  # fmt: skip
+                eikonal_points: int, free_points: int = 0,
+                color_points: int | None = None,
+                rgb_start: int | None = None) -> NeuralConfig:  # fmt: skip
     """The RGB-D version of a scan config (seed §2.6, reference §4.5/4.7): an SDF instead of
     occupancy, min-pooling, L1 on the observed points' SDF + eikonal (λ 0.5), normal loss
     λ 0.1, no bone occupancy loss; on-surface samples only."""
     cfg = copy_config(base)
-    cfg.model = replace(cfg.model, geometry="sdf")
-    # registration starts stay off in RGB-D mode until they are measured there (issue 12)
+    # registration starts (issue 12), the texture feature grid, the colour-sample count and
+    # the skinning total variation (issue 11) stay as they were in RGB-D mode until they are
+    # measured there
+    cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0)
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
+        lambda_tv=0.0, color_points=color_points or base.train.color_points,
+        rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip
     return cfg
 
@@ -76,7 +85,8 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
 RGBD_PAPER = rgbd_config(PAPER, lr=1e-4, points_per_frame=12_000, frames_per_batch=1,
                          eikonal_points=6000)  # fmt: skip
 RGBD_QUICK = rgbd_config(QUICK, lr=QUICK.train.lr, points_per_frame=1000, frames_per_batch=2,
-                         eikonal_points=1000, free_points=500)  # fmt: skip
+                         eikonal_points=1000, free_points=500, color_points=300,
+                         rgb_start=150)  # fmt: skip
 
 METHOD = NeuralMethod(
     "xavatar",

@@ -20,6 +20,7 @@ from xavatar.model.deformer import ForwardDeformer
 from xavatar.model.networks import ImplicitMLP
 from xavatar.model.prior import PRIOR_SLOPE, BodySDFPrior
 from xavatar.model.skinning import MLPSkinningField, VoxelSkinningField
+from xavatar.model.texture import FeatureGrid
 
 #: Occupancy logit given to candidates that did not converge (X-Avatar: −100; for an SDF
 #: avatar that is an SDF of +100 / SDF_SCALE = +0.33 m, "far outside").
@@ -88,9 +89,18 @@ class XAvatar(nn.Module):
                                       support=cfg.support_distance)  # fmt: skip
         elif cfg.geometry_prior != "none":
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
+        self.color_grid = None
+        if cfg.color_grid_channels:
+            boxes = _part_boxes(body, cfg)
+            lo, hi = boxes[0][0] - 0.05, boxes[0][1] + 0.05  # loose clothes reach farther out
+            self.color_grid = FeatureGrid(
+                [(lo, hi, cfg.color_grid_res), (*boxes[3][:2], cfg.color_grid_head_res)],
+                cfg.color_grid_channels,
+            )
         self.color_net = ImplicitMLP(
             6, 3, cfg.color_width, cfg.color_depth, frequencies=cfg.frequencies,
-            cond_dim=cfg.cond_embed + cfg.shape_width, cond_embed=0, skip=cfg.color_skip,
+            cond_dim=cfg.cond_embed + cfg.shape_width + cfg.color_grid_channels, cond_embed=0,
+            skip=cfg.color_skip,
         )  # fmt: skip
         if cfg.skinning == "mlp":
             field = MLPSkinningField(body.parents, cfg.skin_width, cfg.skin_depth)
@@ -157,7 +167,10 @@ class XAvatar(nn.Module):
         return normals, rgb
 
     def _rgb(self, x: Tensor, normals: Tensor, embedded: Tensor, feature: Tensor) -> Tensor:
-        cond_rgb = torch.cat([embedded.expand(*feature.shape[:-1], -1), feature], dim=-1)
+        cond_rgb = [embedded.expand(*feature.shape[:-1], -1), feature]
+        if self.color_grid is not None:
+            cond_rgb.append(self.color_grid(x))
+        cond_rgb = torch.cat(cond_rgb, dim=-1)
         return torch.sigmoid(self.color_net(torch.cat([x, normals], dim=-1), cond_rgb))
 
     def color(self, xc: Tensor, normals: Tensor, cond: Tensor,

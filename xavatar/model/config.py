@@ -54,6 +54,13 @@ class ModelConfig:
     """Body grid (D, H, W) of the precomputed body SDF (body prior only)."""
     prior_part_res: tuple[int, int, int] = (40, 40, 40)
     """Hand / head grids of the precomputed body SDF (body prior only)."""
+    color_grid_channels: int = 0
+    """Channels of a learned canonical feature grid that the texture MLP also reads
+    (:mod:`xavatar.model.texture`; 0: none, X-Avatar's plain MLP)."""
+    color_grid_res: tuple[int, int, int] = (48, 160, 128)
+    """Body grid (D=z, H=y, W=x) of the texture feature grid (about 1 cm voxels)."""
+    color_grid_head_res: tuple[int, int, int] = (64, 64, 64)
+    """Head grid of the texture feature grid (about 5 mm voxels: eyes, mouth)."""
     broyden_steps: int = 50
     """Broyden iterations of the correspondence search (X-Avatar: 50)."""
     broyden_tolerance: float = 1e-5

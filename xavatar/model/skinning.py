@@ -278,6 +278,11 @@ class VoxelSkinningField(nn.Module):
     @torch.no_grad()
     def fit_to(self, weight_fn) -> None:
         """Set every voxel to the logits of ``weight_fn(points (N, 3)) → weights (N, J)``."""
-        for k, p in enumerate(self.logits):
-            p.copy_(self.softmax.inverse(weight_fn(self.grids.centers(k))) / SOFT_BLEND)
+        for k in range(len(self.logits)):
+            self.set_weights(k, weight_fn(self.grids.centers(k)))
+
+    @torch.no_grad()
+    def set_weights(self, k: int, weights: Tensor) -> None:
+        """Set box k's voxels to the logits of ``weights`` (V_k, J) (rows sum to 1)."""
+        self.logits[k].copy_(self.softmax.inverse(weights) / SOFT_BLEND)
         self._cache = {}

@@ -89,6 +89,11 @@ class TrainConfig:
     """Skinning supervision: "full" (the body model's weights and joints, fingers and face
     included: X-Avatar) or "body_only" (hands and face rigid, no finger/jaw/eye joint targets:
     SNARF on SMPL); see :mod:`xavatar.train.rig`."""
+    skinning_diffusion: int = 0
+    """Jacobi steps that diffuse the voxel skinning field's starting weights into the space
+    away from the body (:func:`xavatar.train.init.diffuse_weights`): loose clothing starts
+    with a smooth blend of the bones around it.  0: the nearest body vertices' weights
+    everywhere (X-Avatar's pre-training)."""
     init_steps: int = 2000
     """Pre-training steps of geometry + skinning on the body model (seed §2.2; cached)."""
     log_every: int = 10
@@ -133,6 +138,8 @@ class NeuralConfig:
     def from_dict(d: dict) -> "NeuralConfig":
         """Inverse of ``dataclasses.asdict`` (JSON turns tuples into lists)."""
         model = dict(d["model"])
-        for k in ("voxel_body_res", "voxel_part_res", "prior_body_res", "prior_part_res"):
-            model[k] = tuple(model[k])
+        for k in ("voxel_body_res", "voxel_part_res", "prior_body_res", "prior_part_res",
+                  "color_grid_res", "color_grid_head_res"):  # fmt: skip
+            if k in model:  # runs written before a field existed get its default
+                model[k] = tuple(model[k])
         return NeuralConfig(ModelConfig(**model), TrainConfig(**d["train"]))

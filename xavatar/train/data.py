@@ -20,7 +20,14 @@ from torch import Tensor
 from xavatar.body import PartLabel
 from xavatar.body.base import BodyModel, BodyParams
 from xavatar.data.params import read_take_params
-from xavatar.data.xhumans import Subject, Take, read_scan_pkl, rgbd_point_cloud, rgbd_view
+from xavatar.data.xhumans import (
+    Subject,
+    Take,
+    read_atlas_pkl,
+    read_scan_pkl,
+    rgbd_point_cloud,
+    rgbd_view,  # fmt: skip
+)
 from xavatar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -46,6 +53,10 @@ class Frame:
     reg_labels: np.ndarray  # (V,) body part labels
     params: BodyParams | None = None  # the registration (1 frame, translation-free)
     reg_tree: cKDTree | None = None  # over the registration's vertices (anchors of samples)
+    #: area-uniform scan surface samples coloured from the atlas: points (K, 3), colours
+    #: (K, 3) in [0, 1], part labels (K,); None without UVs/atlas (colour samples are then
+    #: scan vertices)
+    color_pool: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 class _Registered(NamedTuple):
@@ -81,6 +92,30 @@ def _registered_frames(subject: Subject, split: str, body: BodyModel, every: int
                               cKDTree(reg_v))  # fmt: skip
 
 
+#: Shares of the colour samples per part (part-aware sampling): the official occupancy split
+#: without its uniform points — the face and hands carry the detail that matters most.
+COLOR_SHARES = {k: v for k, v in PART_SHARES.items() if k != "uniform"}
+COLOR_PARTS = {"body": PartLabel.BODY, "face": PartLabel.FACE,
+               "eyes_mouth": PartLabel.EYES_MOUTH, "left_hand": PartLabel.LEFT_HAND,
+               "right_hand": PartLabel.RIGHT_HAND}  # fmt: skip
+#: Colour samples per training frame drawn once from its textured surface (area-uniform, the
+#: atlas at their interpolated UVs): a scan's vertices are ~1 cm apart, too coarse for stripes.
+COLOR_POOL = 20_000
+
+
+def surface_color_pool(mesh: trimesh.Trimesh, uvs: np.ndarray, atlas: np.ndarray, count: int,
+                       seed: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """``count`` area-uniform points (count, 3) on ``mesh`` and their colours (count, 3) in
+    [0, 1], bilinear from ``atlas`` at the barycentric blend of the per-vertex ``uvs`` (V, 2)."""
+    from xavatar.render.raycast import sample_atlas
+
+    pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[face], pts)
+    uv = (uvs[np.asarray(mesh.faces)[face]] * bary[:, :, None]).sum(1)
+    colors = sample_atlas(atlas, uv) / 255.0
+    return np.asarray(pts, np.float32), colors.astype(np.float32)
+
+
 def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -> list[Frame]:
     frames = []
     labels = body.part_labels.numpy()
@@ -91,9 +126,14 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
         colors = np.full((len(v), 3), 0.5) if baked is None else baked / 255.0
         _, nearest = r.tree.query(v)
         mesh = trimesh.Trimesh(v, scan.faces, process=False)
+        pool = None
+        if baked is not None:  # uvs and atlas are there
+            atlas = read_atlas_pkl(r.take.atlas_file(r.frame))
+            pts, cols = surface_color_pool(mesh, scan.uvs, atlas, COLOR_POOL, seed=r.frame)
+            pool = (pts, cols, labels[r.tree.query(pts)[1]])
         frames.append(Frame(r.take.name, r.frame, r.cond, r.tfs, mesh, labels[nearest],
                             colors.astype(np.float32), r.mesh, labels, r.params,
-                            r.tree))  # fmt: skip
+                            r.tree, pool))  # fmt: skip
     if not frames:
         raise DataError(f"{subject.root}: no {split} frames")
     return frames
@@ -182,13 +222,31 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
     points = np.concatenate(chunks).astype(np.float32)
     occupancy = np.concatenate(occ).astype(np.float32)
     labels = np.concatenate(labs) if part_aware else None
-    # surface points: face vertices first (normal loss), then random vertices (colour loss)
+    # surface points: face vertices first (normal loss), then colour samples (colour loss):
+    # from the frame's textured-surface pool, else random vertices
     face_idx = np.flatnonzero(sl == PartLabel.FACE)
     normal_idx = rng.choice(face_idx if len(face_idx) else np.arange(len(sv)), n_normal)
-    color_idx = rng.integers(0, len(sv), n_color)
-    surf_idx = np.concatenate([normal_idx, color_idx])
-    normals = np.asarray(frame.scan.vertex_normals)[surf_idx]
-    return points, occupancy, labels, sv[surf_idx], frame.scan_colors[surf_idx], normals
+    normals = np.asarray(frame.scan.vertex_normals)[normal_idx]
+    if frame.color_pool is not None:
+        pool_pts, pool_colors, pool_labels = frame.color_pool
+        if part_aware:  # part-weighted like the occupancy samples: the face gets 35 %
+            pick = []
+            for key, k in _counts(n_color, shares=COLOR_SHARES).items():
+                idx = np.flatnonzero(pool_labels == int(COLOR_PARTS[key]))
+                pick.append(rng.choice(idx if len(idx) else np.arange(len(pool_pts)), k))
+            pick = np.concatenate(pick)[:n_color]  # rounding: top up or cut to n_color
+            pick = np.concatenate([pick, rng.integers(0, len(pool_pts), n_color - len(pick))])
+        else:
+            pick = rng.integers(0, len(pool_pts), n_color)
+        color_pts, colors = pool_pts[pick], pool_colors[pick]
+    else:
+        pick = rng.integers(0, len(sv), n_color)
+        color_pts, colors = sv[pick], frame.scan_colors[pick]
+    surface = np.concatenate([sv[normal_idx], color_pts])
+    surface_colors = np.concatenate([frame.scan_colors[normal_idx], colors])
+    # the colour samples' normals are never read (only the face points have a normal loss)
+    normals = np.concatenate([normals, np.zeros((n_color, 3))])
+    return points, occupancy, labels, surface, surface_colors, normals
 
 
 def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: bool, n_normal: int,

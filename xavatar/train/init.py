@@ -46,7 +46,34 @@ def template_weight_fn(body: BodyModel, k: int = 4, rig: Rig | None = None):
     return fn
 
 
-def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, rig: Rig) -> str:
+#: Voxels nearer the body than this (m) keep the body's weights during diffusion.
+DIFFUSION_BAND = 0.05
+
+
+def diffuse_weights(weights: torch.Tensor, res: tuple[int, int, int], fixed: torch.Tensor,
+                    iterations: int) -> torch.Tensor:  # fmt: skip
+    """Harmonic extension of skinning weights on a voxel grid: ``iterations`` Jacobi steps of
+    the 6-neighbour average (borders replicated), with the ``fixed`` (V,) voxels held at their
+    values.  weights (V, J) in row order of a (D, H, W) grid → (V, J), rows still summing to 1.
+
+    Free space between limbs then blends the bones around it smoothly (a point between the
+    knees gets both legs and the pelvis) instead of the nearest limb's weights, which tear a
+    loose skirt apart whenever the legs part — the "diffused skinning" of clothed-avatar
+    methods (e.g. FITE), here as the initialisation of the voxel field."""
+    d, h, w = res
+    grid = weights.T.reshape(1, -1, d, h, w)
+    keep = fixed.view(1, 1, d, h, w)
+    start = grid.clone()
+    for _ in range(iterations):
+        p = torch.nn.functional.pad(grid, (1, 1, 1, 1, 1, 1), mode="replicate")
+        avg = (p[..., 2:, 1:-1, 1:-1] + p[..., :-2, 1:-1, 1:-1] + p[..., 1:-1, 2:, 1:-1]
+               + p[..., 1:-1, :-2, 1:-1] + p[..., 1:-1, 1:-1, 2:] + p[..., 1:-1, 1:-1, :-2]) / 6
+        grid = torch.where(keep, start, avg)
+    return grid.reshape(-1, d * h * w).T.contiguous()
+
+
+def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, rig: Rig,
+               diffusion: int = 0) -> str:  # fmt: skip
     model = asdict(avatar.cfg)
     # pre-training sees the zero condition, so what the fields are conditioned on does not
     # change the start (and earlier caches keep their keys)
@@ -57,20 +84,24 @@ def _cache_key(body: BodyModel, avatar: XAvatar, steps: int, rig: Rig) -> str:
             "model": model, "steps": steps, "version": INIT_VERSION}  # fmt: skip
     if rig.cache_tag():
         spec["skinning"] = rig.cache_tag()
+    if diffusion:  # added later: undiffused keys stay as they were
+        spec["diffusion"] = [diffusion, DIFFUSION_BAND]
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cache=None,
-               rig: Rig | None = None) -> dict:  # fmt: skip
+               rig: Rig | None = None, diffusion: int = 0) -> dict:  # fmt: skip
     """Pre-train ``avatar``'s geometry and skinning on the canonical body (or load the cache).
 
     ``rig``: the skinning targets (default: the body model's own; the body-only rig gives rigid
     hands and face — the SNARF baseline, which has no face or hand skinning supervision).
+    ``diffusion``: Jacobi steps of :func:`diffuse_weights` on a voxel field's body grid
+    beyond DIFFUSION_BAND from the body (0: the nearest vertices' weights everywhere).
 
     Returns {"cached": bool, "seconds": float, "accuracy": canonical occupancy accuracy}."""
     rig = rig or make_rig(body)
     folder = (cache or cache_dir()) / "init"
-    path = folder / f"{_cache_key(body, avatar, steps, rig)}.pt"
+    path = folder / f"{_cache_key(body, avatar, steps, rig, diffusion)}.pt"
     if path.exists():
         state = torch.load(path, map_location="cpu", weights_only=True)
         avatar.shape_net.load_state_dict(state["shape_net"])
@@ -82,6 +113,13 @@ def initialise(avatar: XAvatar, body: BodyModel, steps: int, seed: int = 0, cach
     field = avatar.deformer.skinning
     if isinstance(field, VoxelSkinningField):
         field.fit_to(weight_fn)
+        if diffusion:
+            centers = field.grids.centers(0)
+            near = torch.cat([torch.cdist(c, body.canonical_vertices.detach()).min(-1).values
+                              for c in centers.split(4000)])  # fmt: skip
+            w = diffuse_weights(weight_fn(centers), field.grids.res[0], near < DIFFUSION_BAND,
+                                diffusion)  # fmt: skip
+            field.set_weights(0, w)
     mesh = trimesh.Trimesh(
         body.canonical_vertices.detach().numpy(), body.faces.numpy(), process=False
     )

@@ -110,3 +110,11 @@ def eikonal_loss(sdf_fn, xc: Tensor) -> Tensor:
         sdf = sdf_fn(x)
         grad = torch.autograd.grad(sdf.sum(), x, create_graph=True)[0]
     return (grad.norm(dim=-1) - 1).pow(2).mean()
+
+
+def color_loss(rgb: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """L1 colour loss (seed §2.7): mean absolute difference over channels and the masked
+    points; rgb, target (B, K, 3) in [0, 1], mask (B, K) bool (zero when nothing is masked)."""
+    if not mask.any():
+        return rgb.sum() * 0.0
+    return (rgb - target).abs().mean(-1)[mask].mean()

@@ -138,21 +138,32 @@ class TrainStep(nn.Module):
             xe = self.priors.eikonal_points(cond.shape[0], c.eikonal_points, c.eikonal_sigma)
             terms["eikonal"] = L.eikonal_loss(lambda x: a.canonical_sdf(x, cond), xe)
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
-        k = min(batch.points.shape[1], max(c.normal_points, c.color_points if use_rgb else 0))
-        if k and (c.lambda_normal > 0 or use_rgb):
-            # the batch is in part order: an evenly spread subset covers every part
-            sub = torch.linspace(0, batch.points.shape[1] - 1, k, device=cond.device).long()
-            normals, rgb = a.normals_and_color(
-                out["xc"][:, :n][:, sub], cond, tfs, color=use_rgb, create_graph=True
-            )
-            okk = ok[:, sub]
-            nk = min(k, c.normal_points)
-            if c.lambda_normal > 0 and okk[:, :nk].any():
-                diff = (normals[:, :nk] - batch.normals[:, sub[:nk]]).norm(dim=-1)
-                terms["normal"] = diff[okk[:, :nk]].mean()
-            if use_rgb and okk.any():
-                terms["rgb"] = (rgb - batch.colors[:, sub]).abs().sum(-1)[okk].mean()
+        # the batch is in part order: evenly spread subsets cover every part
+        spread = lambda k: torch.linspace(0, n - 1, min(k, n), device=cond.device).long()  # noqa: E731
+        if c.lambda_normal > 0 and c.normal_points:
+            sub = spread(c.normal_points)
+            normals, _ = a.normals_and_color(out["xc"][:, sub], cond, tfs, color=False,
+                                             create_graph=True)  # fmt: skip
+            if ok[:, sub].any():
+                diff = (normals - batch.normals[:, sub]).norm(dim=-1)
+                terms["normal"] = diff[ok[:, sub]].mean()
+        if use_rgb and c.color_points:
+            sub = spread(c.color_points)
+            rgb = self._colors(out["xc"][:, sub], cond, tfs)
+            terms["rgb"] = L.color_loss(rgb, batch.colors[:, sub], ok[:, sub])
         return terms
+
+    def _colors(self, xc: Tensor, cond: Tensor, tfs: Tensor) -> Tensor:
+        """Predicted colours (B, K, 3) at canonical correspondences xc (B, K, 3) for the RGB
+        loss, with everything the texture field reads held fixed — the correspondence, its
+        deformed normal, the geometry network's features and condition embedding (seed §2.7;
+        the official code gives colour points no correction term) — so colour errors train
+        the texture field alone and never push the skinning or the geometry."""
+        xs = xc.detach()
+        normals, _ = self.avatar.normals_and_color(xs, cond, tfs, color=False)
+        with torch.no_grad():
+            _, embedded, feature = self.avatar.occupancy_and_features(xs, cond)
+        return self.avatar.color(xs, normals.detach(), cond, (embedded, feature))
 
     def _scan_terms(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int):
         c, a = self.cfg, self.avatar
@@ -165,18 +176,27 @@ class TrainStep(nn.Module):
         if c.lambda_normal > 0 or use_rgb:
             # surface points: find their canonical correspondences (full init set), then
             # normals (face slice) and colours
+            # surface points: the face points of the normal loss first (their correspondences
+            # differentiable: normals train geometry and skinning), then the colour samples
+            # (searched without gradients: colours train the texture field alone)
             starts = self._starts(batch.surface, batch.surface_anchors, tfs)
-            surf = a.query(batch.surface, cond, tfs, None, differentiable=True, starts=starts)
-            normals, rgb = a.normals_and_color(
-                surf["xc"], cond, tfs, color=use_rgb, create_graph=True
-            )
-            ok = surf["converged"]
             k = batch.normal_count
-            if c.lambda_normal > 0 and ok[:, :k].any():
-                diff = (normals[:, :k] - batch.surface_normals[:, :k]).pow(2).sum(-1)
-                terms["normal"] = diff[ok[:, :k]].mean()
-            if use_rgb and ok.any():
-                terms["rgb"] = (rgb - batch.surface_colors).abs().sum(-1)[ok].mean()
+            part = lambda s: None if starts is None else starts[:, s]  # noqa: E731
+            if c.lambda_normal > 0 and k:
+                surf = a.query(batch.surface[:, :k], cond, tfs, None, differentiable=True,
+                               starts=part(slice(None, k)))  # fmt: skip
+                ok = surf["converged"]
+                if ok.any():
+                    normals, _ = a.normals_and_color(surf["xc"], cond, tfs, color=False,
+                                                     create_graph=True)  # fmt: skip
+                    diff = (normals - batch.surface_normals[:, :k]).pow(2).sum(-1)
+                    terms["normal"] = diff[ok].mean()
+            if use_rgb and batch.surface.shape[1] > k:
+                with torch.no_grad():
+                    surf = a.query(batch.surface[:, k:], cond, tfs, None,
+                                   starts=part(slice(k, None)))  # fmt: skip
+                rgb = self._colors(surf["xc"], cond, tfs)
+                terms["rgb"] = L.color_loss(rgb, batch.surface_colors[:, k:], surf["converged"])
         return terms
 
 
@@ -346,7 +366,8 @@ class Trainer:
         if self.resumed:
             opt_state = self.resume()
         else:
-            self.init_info = initialise(self.avatar, body, self.cfg.init_steps, seed, rig=rig)
+            self.init_info = initialise(self.avatar, body, self.cfg.init_steps, seed, rig=rig,
+                                        diffusion=self.cfg.skinning_diffusion)  # fmt: skip
             log.info(
                 "initialisation: %s (%.1f s)",
                 "cached" if self.init_info["cached"] else "pre-trained",
