@@ -57,3 +57,5 @@ def test_evaluate_ground_truth_against_itself_and_mismatched_frames(tiny_subject
     with pytest.raises(DataError, match="frame lists must match"):
         evaluate(pred, tiny_subject, "test", samples=500)
     assert main(["evaluate", "--pred", str(pred), "--gt", str(tiny_subject)]) == 2
+    assert main(["evaluate", "--pred", str(pred), "--gt", str(tiny_subject), "--views",
+                 "-1"]) == 2  # fmt: skip

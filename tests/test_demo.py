@@ -16,7 +16,7 @@ def test_tiny_demo_end_to_end(tmp_path, anny_body):
     out = tmp_path / "demo"
     settings = DemoSettings(
         SynthConfig(train_takes=1, test_takes=1, frames=3, test_frames=2, atlas_size=128),
-        steps=4, resolution=96, samples=2000, renders=2, image_size=128,
+        steps=4, resolution=96, samples=2000, renders=2, image_size=256,
         overrides={"train.points_per_frame": 400, "train.val_points": 300,
                    "train.normal_points": 20, "train.color_points": 60},
     )  # fmt: skip

@@ -49,7 +49,8 @@ def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
     for preset in ("quick", "paper"):
         scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
         # the texture feature grid stays off in RGB-D mode until it is measured there
-        assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0}
+        assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0,
+                                 "prior_expressions": False}  # fmt: skip
         assert rgbd["train"]["lambda_tv"] == 0
         t = rgbd["train"]
         assert (t["lambda_bone"], t["lambda_normal"], t["lambda_eikonal"]) == (0, 0.1, 0.5)

@@ -59,3 +59,36 @@ def test_distance_gradient_is_finite_inside_and_outside_the_box(prior):
     g = torch.autograd.grad(prior.distance(x).sum(), x)[0]
     assert torch.isfinite(g).all()
     assert 0.5 < g[1].norm() < 2.5, g[1]
+
+
+def test_expression_prior_follows_the_body_models_expressions(anny_body):
+    """With ``prior_expressions`` the prior's surface near the face moves with ψ: at the
+    vertices of the star-pose body *with* an expression, the prior's distance is a fraction of
+    the displacement the zero-expression prior reads there; without ψ (or outside the head
+    box) nothing changes."""
+    cfg = get_method("xavatar").config("quick").model
+    cfg.prior_expressions = True
+    prior = XAvatar(cfg, anny_body).prior
+    names = anny_body.expression_labels
+    psi = torch.zeros(1, anny_body.n_expression)
+    psi[0, names.index("jawOpen")] = 1.0
+    psi[0, names.index("mouthSmileLeft")] = 1.0
+    basis = anny_body.expression_basis()
+    moved = anny_body.canonical_vertices + (psi[0, :, None, None] * basis).sum(0)
+    shift = (moved - anny_body.canonical_vertices).norm(dim=-1)
+    sel = shift > 0.004  # vertices this expression moves by more than 4 mm
+    assert sel.sum() > 50
+    x = moved[sel][None]
+    with torch.no_grad():
+        plain = prior.distance(x).abs()
+        follows = (prior.distance(x) - prior.expression_shift(x, psi)).abs()
+        far = anny_body.canonical_vertices[anny_body.canonical_vertices[:, 1].argmin()][None, None]
+        assert prior.expression_shift(far, psi).abs().max() == 0  # a foot: no shift
+    # measured: medians 2.8 → 2.0 mm (first order: the lips' 5–14 mm motions are beyond it)
+    assert plain.median() > 0.002, plain.median()
+    assert follows.median() < 0.8 * plain.median(), (follows.median(), plain.median())
+    # the avatar's score uses it (cond's expression part), and a zero ψ changes nothing
+    out = torch.zeros(1, x.shape[1])
+    zero = torch.zeros_like(psi)
+    assert torch.equal(prior(out, x, zero), prior(out, x))
+    assert (prior(out, x, psi) - prior(out, x)).abs().max() > 0.5  # logits per 300/m

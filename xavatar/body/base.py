@@ -309,6 +309,21 @@ class BodyModel(nn.Module, ABC):
         cano.shape = params.shape
         return self._native(cano)[2]
 
+    def expression_basis(self) -> Tensor:
+        """Canonical-space vertex displacement per unit expression coefficient, (E, V, 3): the
+        star-pose body with expression e_k minus the one without (blend shapes are linear, so
+        Σ_k ψ_k basis_k is the canonical expression offset of ψ).  Computed once per model."""
+        cached = getattr(self, "_expression_basis", None)
+        if cached is not None:
+            return cached
+        e = self.n_expression
+        params = self.canonical_params(e + 1)
+        params.expression[1:] = torch.eye(e, dtype=params.expression.dtype)
+        with torch.no_grad():
+            v = self.forward(params, validate=False).vertices
+        self._expression_basis = (v[1:] - v[:1]).detach()
+        return self._expression_basis
+
     def canonical(self, shape: Tensor | None = None) -> BodyOutput:
         """The body in the canonical star pose (bone_transforms are identities)."""
         params = self.canonical_params(1)

@@ -134,11 +134,14 @@ def evaluate(
             m = frame_metrics(pm, gm, reg, labels, samples=samples, seed=frame)
             if views:
                 atlas = take.atlas_file(frame)
-                atlas = read_atlas_pkl(atlas) if atlas.exists() and scan.uvs is not None else None
-                # unprocessed: the scan's UV seams split vertices that processing would merge
-                textured = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
-                m.update(frame_image_metrics(pm, textured, atlas, scan.uvs, reg, labels, views,
-                                             image_size))  # fmt: skip
+                if atlas.exists() and scan.uvs is not None:
+                    # unprocessed: the scan's UV seams split vertices processing would merge
+                    textured = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+                    m.update(frame_image_metrics(pm, textured, read_atlas_pkl(atlas), scan.uvs,
+                                                 reg, labels, views, image_size))  # fmt: skip
+                else:  # an untextured scan has no colours to compare with
+                    m.update({f"{p}/{k}": float("nan") for p in IMAGE_PARTS
+                              for k in IMAGE_METRICS})  # fmt: skip
             rows.append({"take": take.name, "frame": frame, **m})
             bar.update(1)
     bar.close()

@@ -3,8 +3,8 @@ expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
 for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a body-SDF
-geometry prior, a texture feature grid, fewer points and steps, correspondence searches that
-start from the registration).  Each has an
+geometry prior that follows the body model's expressions, a texture feature grid, fewer points
+and steps, correspondence searches that start from the registration).  Each has an
 RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
@@ -29,6 +29,7 @@ QUICK = NeuralConfig(
         color_grid_channels=4,
         skinning="voxel",
         geometry_prior="body",
+        prior_expressions=True,
         support_distance=0.2,
         broyden_steps=30,
         chunk=60_000,
@@ -65,10 +66,11 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     occupancy, min-pooling, L1 on the observed points' SDF + eikonal (λ 0.5), normal loss
     λ 0.1, no bone occupancy loss; on-surface samples only."""
     cfg = copy_config(base)
-    # registration starts (issue 12), the texture feature grid, the colour-sample count and
-    # the skinning total variation (issue 11) stay as they were in RGB-D mode until they are
-    # measured there
-    cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0)
+    # registration starts (issue 12), the texture feature grid, the expression prior, the
+    # colour-sample count and the skinning total variation (issue 11) stay as they were in
+    # RGB-D mode until they are measured there
+    cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
+                        prior_expressions=False)  # fmt: skip
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,

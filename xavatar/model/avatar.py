@@ -70,6 +70,7 @@ class XAvatar(nn.Module):
         elif cfg.condition != "pose_expression":
             raise ValueError(f"unknown condition {cfg.condition!r}")
         self.register_buffer("cond_mask", mask, persistent=False)
+        self.expression_start = 3 * body.n_body  # where ψ starts in the condition
         if cfg.geometry not in ("occupancy", "sdf"):
             raise ValueError(f"unknown geometry {cfg.geometry!r}")
         self.geometry = cfg.geometry
@@ -84,9 +85,11 @@ class XAvatar(nn.Module):
             with torch.no_grad():
                 self.shape_net.layers[-1].bias.zero_()
             faces = body.faces.cpu().numpy()
+            boxes = _part_boxes(body, cfg, prior=True)
+            basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
             self.prior = BodySDFPrior(body.canonical_vertices.detach().cpu().numpy(), faces,
-                                      _part_boxes(body, cfg, prior=True),
-                                      support=cfg.support_distance)  # fmt: skip
+                                      boxes, support=cfg.support_distance,
+                                      expression_basis=basis, expression_box=boxes[-1])  # fmt: skip
         elif cfg.geometry_prior != "none":
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
         self.color_grid = None
@@ -128,7 +131,7 @@ class XAvatar(nn.Module):
         (``BodyModel.condition``; the parts this avatar is not conditioned on are ignored)."""
         cond = cond * self.cond_mask
         c = cond.view(cond.shape[0], *([1] * (xc.ndim - 2)), cond.shape[-1])
-        return self._score(self.shape_net(xc, c)[..., 0], xc)
+        return self._score(self.shape_net(xc, c)[..., 0], xc, cond)
 
     def canonical_sdf(self, xc: Tensor, cond: Tensor) -> Tensor:
         """Signed distance (m, negative inside) at canonical xc (B, …, 3) → (B, …); an SDF
@@ -137,12 +140,14 @@ class XAvatar(nn.Module):
             raise ValueError("canonical_sdf needs an SDF avatar (model.geometry = 'sdf')")
         return sdf_from_score(self.canonical_occupancy(xc, cond))
 
-    def _score(self, out: Tensor, xc: Tensor) -> Tensor:
-        """The geometry network's raw output (…) → the inside-positive score (…).  With the
-        body prior the network is a residual in score units for both geometries; without it
-        an SDF network outputs metres (geometric init: a sphere's SDF)."""
+    def _score(self, out: Tensor, xc: Tensor, cond: Tensor) -> Tensor:
+        """The geometry network's raw output (B, …) at xc (B, …, 3) → the inside-positive
+        score (B, …).  With the body prior the network is a residual in score units for both
+        geometries (the prior moved by the masked condition's expression when it has an
+        expression basis); without it an SDF network outputs metres (geometric init: a
+        sphere's SDF)."""
         if self.prior is not None:
-            return self.prior(out, xc)
+            return self.prior(out, xc, cond[:, self.expression_start :])
         return out if self.geometry == "occupancy" else -SDF_SCALE * out
 
     def normals_and_color(
@@ -154,9 +159,9 @@ class XAvatar(nn.Module):
         skinning Jacobian (occupancy grows inward, so the outward normal is its negative)."""
         with torch.enable_grad():
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
-            c = (cond * self.cond_mask)[:, None, :]
-            out, embedded, feature = self.shape_net(x, c, return_features=True)
-            logit = self._score(out[..., 0], x)
+            masked = cond * self.cond_mask
+            out, embedded, feature = self.shape_net(x, masked[:, None, :], return_features=True)
+            logit = self._score(out[..., 0], x, masked)
             grad = torch.autograd.grad(logit.sum(), x, create_graph=create_graph)[0]
             _, jac = self.deformer.jacobian(x, tfs, create_graph=create_graph)
             if not create_graph:
@@ -188,9 +193,9 @@ class XAvatar(nn.Module):
         """:meth:`canonical_occupancy` at xc (B, N, 3) → score (B, N), with the texture
         field's inputs from the same pass: condition embedding (B, 1, E) and the geometry
         network's last hidden features (B, N, W)."""
-        c = (cond * self.cond_mask)[:, None, :]
-        out, embedded, feature = self.shape_net(xc, c, return_features=True)
-        return self._score(out[..., 0], xc), embedded, feature
+        masked = cond * self.cond_mask
+        out, embedded, feature = self.shape_net(xc, masked[:, None, :], return_features=True)
+        return self._score(out[..., 0], xc, masked), embedded, feature
 
     # ---- deformed space ------------------------------------------------------------------
     def query(

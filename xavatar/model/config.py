@@ -47,6 +47,11 @@ class ModelConfig:
     """Resolution of each hand / head grid of the voxel skinning field."""
     geometry_prior: Literal["none", "body"] = "none"
     """"none" (X-Avatar: plain MLP, geometric init) or "body" (MLP residual on the body's SDF)."""
+    prior_expressions: bool = False
+    """With the body prior: move the prior's surface near the face with the frame's
+    expression through the body model's own blend shapes (normal component, first order;
+    :class:`xavatar.model.prior.BodySDFPrior`), so expressions start right instead of being
+    learned from ψ alone.  False: the zero-expression body (the residual learns them)."""
     support_distance: float | None = None
     """With the body prior: canonical points farther than this (m) from the body are empty
     (at most prior.TRUNCATION).  None: no limit."""

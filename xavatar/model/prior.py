@@ -26,11 +26,42 @@ PRIOR_SLOPE = 300.0
 TRUNCATION = 0.25
 
 
+#: Beyond this distance (m) from the face the expression shift of the prior fades to zero.
+EXPRESSION_REACH = 0.05
+
+
+def expression_shifts(vertices: np.ndarray, faces: np.ndarray, basis: np.ndarray,
+                      points: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Per point (P, 3) and expression (E) the outward normal displacement of its nearest
+    canonical vertex per unit expression — basis (E, V, 3) of canonical-space vertex
+    displacements — faded linearly to 0 at EXPRESSION_REACH from it → (P, E)."""
+    normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+    dist, idx = cKDTree(vertices).query(points)
+    shift = np.einsum("evc,vc->ve", basis[:, idx], normals[idx])
+    return (shift * np.clip(1 - dist / EXPRESSION_REACH, 0, 1)[:, None]).astype(np.float32)
+
+
 class BodySDFPrior(nn.Module):
+    """The canonical body's signed distance on voxel grids, optionally moved by the frame's
+    expression: with ``expression_basis`` (E, V, 3) (the body model's canonical vertex
+    displacement per unit expression) the distance near the face becomes
+    sdf₀(x) − Σ_k ψ_k a_k(x), a_k the outward normal displacement of the nearest vertex
+    (first order in ψ; tangential motion is left to the residual).  The avatar then starts
+    with the body model's own expressions instead of having to learn each from ψ — the
+    advantage SMPLX+D has by construction.  The shifts live on ``expression_box`` (the
+    head's box) only; outside it they are zero."""
+
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000,
-                 support: float | None = None):  # fmt: skip
+                 support: float | None = None, expression_basis: np.ndarray | None = None,
+                 expression_box=None):  # fmt: skip
         super().__init__()
         self.support = support
+        self.expressions = None
+        if expression_basis is not None:
+            self.expressions = VoxelGrids([expression_box])
+            pts = self.expressions.centers(0).cpu().numpy()
+            shifts = expression_shifts(vertices, faces, expression_basis, pts)
+            self.shifts = nn.Parameter(torch.from_numpy(shifts), requires_grad=False)
         self.grids = VoxelGrids(boxes)
         spec = np.ascontiguousarray(vertices, np.float32).tobytes()
         spec += repr([tuple(b[2]) for b in boxes]).encode() + f"trunc{TRUNCATION}".encode()
@@ -77,11 +108,23 @@ class BodySDFPrior(nn.Module):
         beyond = (d + gap.clamp_min(1e-12).sqrt()).clamp_max(TRUNCATION)
         return torch.where(gap > 0, beyond, d).reshape(shape)
 
-    def forward(self, logit: Tensor, xc: Tensor) -> Tensor:
-        """Residual logits (…) at xc (…, 3) → prior + residual, and with ``self.support`` (m)
-        capped to empty beyond that distance from the body: canonical space far from the body is
-        never occupied (no "ghost" geometry that no training correspondence ever reaches)."""
+    def expression_shift(self, xc: Tensor, expression: Tensor) -> Tensor:
+        """Outward surface shift (m) at xc (B, …, 3) for expressions (B, E) → (B, …)."""
+        flat = xc.reshape(-1, 3)
+        box = self.expressions
+        inside = ((flat >= box.box_min[0]) & (flat <= box.box_max[0])).all(-1)
+        a = box.interpolate([self.shifts], flat) * inside[:, None]  # (P, E)
+        a = a.view(xc.shape[0], -1, a.shape[-1])
+        return (a * expression[:, None, :]).sum(-1).view(xc.shape[:-1])
+
+    def forward(self, logit: Tensor, xc: Tensor, expression: Tensor | None = None) -> Tensor:
+        """Residual logits (B, …) at xc (B, …, 3) → prior + residual, and with ``self.support``
+        (m) capped to empty beyond that distance from the body: canonical space far from the
+        body is never occupied (no "ghost" geometry that no training correspondence ever
+        reaches).  ``expression`` (B, E): the frames' expressions (with an expression basis)."""
         d = self.distance(xc)
+        if self.expressions is not None and expression is not None:
+            d = d - self.expression_shift(xc, expression)
         out = logit - PRIOR_SLOPE * d
         if self.support is not None:
             out = torch.minimum(out, PRIOR_SLOPE * (self.support - d))

@@ -26,7 +26,7 @@ from xavatar.data.xhumans import (
     read_atlas_pkl,
     read_scan_pkl,
     rgbd_point_cloud,
-    rgbd_view,  # fmt: skip
+    rgbd_view,
 )
 from xavatar.errors import DataError
 

@@ -174,8 +174,6 @@ class TrainStep(nn.Module):
             terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
         if c.lambda_normal > 0 or use_rgb:
-            # surface points: find their canonical correspondences (full init set), then
-            # normals (face slice) and colours
             # surface points: the face points of the normal loss first (their correspondences
             # differentiable: normals train geometry and skinning), then the colour samples
             # (searched without gradients: colours train the texture field alone)
