@@ -45,6 +45,11 @@ def test_sampled_points_have_the_right_labels_and_box(tiny_subject, anny_body):
     assert 0.3 < face < 0.4, face
     pool_face = np.isin(pool_labels, (PartLabel.FACE, PartLabel.EYES_MOUTH)).mean()
     assert pool_face < 0.15  # far more than their share of the surface
+    # train.color_sampling = "uniform": the surface's own shares
+    *_, surface, _, _ = sample_frame(frame, 200, 0.01, rng, True, 10, 2000, color_by_part=False)
+    uniform_face = np.isin(pool_labels[tree.query(surface[10:])[1]],
+                           (PartLabel.FACE, PartLabel.EYES_MOUTH)).mean()  # fmt: skip
+    assert abs(uniform_face - pool_face) < 0.03, (uniform_face, pool_face)
 
 
 def test_surface_color_pool_reads_the_atlas_between_vertices():

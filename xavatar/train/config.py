@@ -44,6 +44,12 @@ class TrainConfig:
     any part)."""
     color_points: int = 1000
     """Surface points per frame with an RGB loss (RGB-D mode: of the sampled cloud points)."""
+    color_sampling: Literal["parts", "uniform"] = "uniform"
+    """Colour samples of part-aware training (scan mode, textured scans): "uniform" over the
+    surface (what SNARF's non-part-aware sampling always uses) or "parts" (the official part
+    shares: face and eyes/mouth 35 %, hands 26 %).  Measured on the quick demo's settings:
+    uniform gives texture PSNR 17.5 dB against 15.2 with "parts" (the garments carry most of
+    the image) at equal Face CD (1.91 vs 1.86 mm)."""
     lambda_occ: float = 1.0
     """Weight of the occupancy BCE loss."""
     lambda_normal: float = 1.0

@@ -176,7 +176,8 @@ def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
 def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, part_aware: bool,
                  n_normal: int, n_color: int, uniform_fraction: float | None = None,
-                 uniform_pad: float = 0.1, hands_from_scan: bool = False):  # fmt: skip
+                 uniform_pad: float = 0.1, hands_from_scan: bool = False,
+                 color_by_part: bool = True):  # fmt: skip
     """Points, occupancy and labels for one frame (numpy).  Uniform points fill the scan's
     bounding box padded by ``uniform_pad`` (m).  Hand samples (part-aware only) lie around the
     registration's hand vertices with the registration's occupancy, as in X-Avatar, or with
@@ -229,7 +230,7 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
     normals = np.asarray(frame.scan.vertex_normals)[normal_idx]
     if frame.color_pool is not None:
         pool_pts, pool_colors, pool_labels = frame.color_pool
-        if part_aware:  # part-weighted like the occupancy samples: the face gets 35 %
+        if part_aware and color_by_part:  # part-weighted like the occupancy samples (face 35 %)
             pick = []
             for key, k in _counts(n_color, shares=COLOR_SHARES).items():
                 idx = np.flatnonzero(pool_labels == int(COLOR_PARTS[key]))
@@ -251,9 +252,11 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
 
 def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: bool, n_normal: int,
                  n_color: int, uniform_fraction: float | None = None, uniform_pad: float = 0.1,
-                 hands_from_scan: bool = False) -> PointBatch:  # fmt: skip
+                 hands_from_scan: bool = False,
+                 color_by_part: bool = True) -> PointBatch:  # fmt: skip
     parts = [sample_frame(f, n, sigma, rng, part_aware, n_normal, n_color, uniform_fraction,
-                          uniform_pad, hands_from_scan) for f in frames]  # fmt: skip
+                          uniform_pad, hands_from_scan, color_by_part)
+             for f in frames]  # fmt: skip
     labels = parts[0][2]
     t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
     anchors = surface_anchors = None

@@ -434,7 +434,8 @@ class Trainer:
         else:
             batch = sample_batch(fs, c.points_per_frame, c.sigma, self.rng, c.part_aware,
                                  c.normal_points, c.color_points, c.uniform_fraction,
-                                 c.uniform_pad, hands_from_scan=self.poses is not None)  # fmt: skip
+                                 c.uniform_pad, hands_from_scan=self.poses is not None,
+                                 color_by_part=c.color_sampling == "parts")  # fmt: skip
         batch = _to(batch, self.device)
         if self.poses is not None:  # the frames' refined poses, differentiable
             cond, tfs = self.poses.inputs(self.body, torch.as_tensor(pick))
