@@ -33,6 +33,8 @@ IMAGE_METRICS = ("psnr", "ssim", "psnr_overlap")
 IMAGE_PARTS = ("all", "hands", "face")
 #: Smallest crop side (pixels) that is measured (SSIM needs 7; fewer pixels say little).
 MIN_CROP = 16
+#: Labels of the face crop's region (eyes and mouth lie inside the face's box anyway).
+FACE_CROP_LABELS = (PartLabel.FACE, PartLabel.EYES_MOUTH)
 
 
 def evaluation_cameras(bounds: np.ndarray, views: int = 4, size: int = 512) -> list[Camera]:
@@ -120,7 +122,7 @@ def frame_image_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, gt_atlas: np
     if registration is not None and labels is not None:
         parts["hands"] = [registration[labels == h]
                           for h in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND)]  # fmt: skip
-        parts["face"] = [registration[np.isin(labels, (PartLabel.FACE, PartLabel.EYES_MOUTH))]]
+        parts["face"] = [registration[np.isin(labels, FACE_CROP_LABELS)]]
     scores: dict[str, list[float]] = {f"{p}/{m}": [] for p in IMAGE_PARTS for m in IMAGE_METRICS}
     for cam in cams:
         a = render_albedo(pred, cam)
@@ -157,7 +159,7 @@ def crop_sheet(tiles: list[tuple[str, trimesh.Trimesh, np.ndarray | None, np.nda
     from PIL import Image, ImageDraw
 
     cam = evaluation_cameras(tiles[0][1].bounds, 1, size)[0]
-    regions = [registration[np.isin(labels, (PartLabel.FACE, PartLabel.EYES_MOUTH))],
+    regions = [registration[np.isin(labels, FACE_CROP_LABELS)],
                registration[labels == PartLabel.RIGHT_HAND]]  # fmt: skip
     crops = [part_crop(cam, pts) for pts in regions]
     columns = []

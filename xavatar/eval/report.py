@@ -49,7 +49,7 @@ def hardware() -> dict:
 def _fmt(value: float, key: str) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
-    return f"{value:.3f}" if key in ("nc", "iou_volume", "iou_bbox") else f"{value:.2f}"
+    return f"{value:.3f}" if key in ("nc", "iou_volume", "iou_bbox", "ssim") else f"{value:.2f}"
 
 
 def _best(table: dict[str, dict], key: str, lower: bool) -> set[str]:
@@ -105,9 +105,7 @@ def texture_table(means: dict[str, dict[str, float]]) -> tuple[list[str], list[l
         for key, _ in metrics:
             for part in PARTS:
                 full = f"{part}/{key}"
-                v = values.get(full)
-                cell = "n/a" if v is None or math.isnan(v) else (
-                    f"{v:.3f}" if key == "ssim" else f"{v:.2f}")  # fmt: skip
+                cell = _fmt(values.get(full), key)
                 if method in _best(means, full, False) and len(means) > 1:
                     cell = f"**{cell}**"
                 row.append(cell)

@@ -151,12 +151,16 @@ class XAvatar(nn.Module):
         return out if self.geometry == "occupancy" else -SDF_SCALE * out
 
     def normals_and_color(
-        self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False
+        self, xc: Tensor, cond: Tensor, tfs: Tensor, color: bool = True, create_graph: bool = False,
+        texture_only: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
         """Deformed-space normals n_d (B, N, 3) and colours (B, N, 3) in [0, 1] at canonical xc.
 
         n_d = −normalise(J⁻ᵀ ∇_xc f): the occupancy gradient mapped through the inverse
-        skinning Jacobian (occupancy grows inward, so the outward normal is its negative)."""
+        skinning Jacobian (occupancy grows inward, so the outward normal is its negative).
+        ``texture_only``: the colours' inputs from the geometry (normal, condition embedding;
+        its features always are) are detached, so a colour loss trains the texture field
+        alone."""
         with torch.enable_grad():
             x = xc if xc.requires_grad else xc.detach().requires_grad_(True)
             masked = cond * self.cond_mask
@@ -168,7 +172,12 @@ class XAvatar(nn.Module):
                 jac = jac.detach()
             n = torch.linalg.solve(jac.transpose(-1, -2), grad.unsqueeze(-1)).squeeze(-1)
             normals = -n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        rgb = self._rgb(x, normals, embedded, feature) if color else None
+        rgb = None
+        if color:
+            if texture_only:
+                rgb = self._rgb(x, normals.detach(), embedded.detach(), feature)
+            else:
+                rgb = self._rgb(x, normals, embedded, feature)
         return normals, rgb
 
     def _rgb(self, x: Tensor, normals: Tensor, embedded: Tensor, feature: Tensor) -> Tensor:

@@ -159,11 +159,7 @@ class TrainStep(nn.Module):
         deformed normal, the geometry network's features and condition embedding (seed §2.7;
         the official code gives colour points no correction term) — so colour errors train
         the texture field alone and never push the skinning or the geometry."""
-        xs = xc.detach()
-        normals, _ = self.avatar.normals_and_color(xs, cond, tfs, color=False)
-        with torch.no_grad():
-            _, embedded, feature = self.avatar.occupancy_and_features(xs, cond)
-        return self.avatar.color(xs, normals.detach(), cond, (embedded, feature))
+        return self.avatar.normals_and_color(xc.detach(), cond, tfs, texture_only=True)[1]
 
     def _scan_terms(self, batch: PointBatch, cond: Tensor, tfs: Tensor, step: int):
         c, a = self.cfg, self.avatar
