@@ -169,7 +169,7 @@ def check_npz_pickles(
     """Vet the object arrays of an ``.npz`` with the restricted unpickler; return their names.
 
     ``np.load(allow_pickle=False)`` already refuses object arrays; this is for files that a
-    third-party loader will open with ``allow_pickle=True`` (the ``smplx`` package does): once
+    third-party loader will open with pickles allowed (the ``smplx`` package does): once
     every embedded pickle passed here, that load cannot run code.
     """
     import numpy as np

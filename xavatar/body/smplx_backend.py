@@ -12,7 +12,7 @@ Hand poses follow the X-Humans files: 45-D axis-angle relative to the SMPL-X han
 Model and label files are read without running code (:mod:`xavatar.safeload`): ``.pkl`` files
 may hold only arrays, plain containers and scipy.sparse matrices, and the object arrays of an
 ``.npz`` (e.g. ``joint2num``) are vetted the same way, because the ``smplx`` package re-reads the
-whole file with ``pickle`` / ``allow_pickle=True`` after our checks.
+whole file with pickle (numpy's pickle-allowing mode) after our checks.
 """
 
 import contextlib
