@@ -78,7 +78,8 @@ def test_register_recovers_the_true_registration(registered):
     rep = json.loads((out / "register_report.json").read_text())
     frame = rep["frames"][0]
     assert frame["landmarks"]["body"] >= 18 and frame["reprojection_px"] < 1.0
-    assert {s["stage"] for s in frame["stages"]} == {"global", "body", "surface", "hands", "face"}
+    stages = [s["stage"] for s in frame["stages"]]
+    assert stages == ["global", "body", "surface", "finger_search", "hands", "face"], stages
     for key in ("seconds_render", "seconds_detect", "seconds_fit", "landmark_error_mm"):
         assert key in frame
     assert report["seconds_per_frame"] > 0

@@ -58,3 +58,29 @@ def test_visibility_against_depth():
     pts = np.array([[0.0, 0.0, 0.55], [0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
     vis = visible_in(pts, [cam], [depth], tolerance=0.1)[0]
     assert vis.tolist() == [True, False, False]  # in front · hidden · outside the image
+
+
+def test_every_fair_view_counts_under_detector_scatter():
+    """MediaPipe-like scatter (σ 6 px in every view) and a swapped detection in two views: with
+    a threshold above the scatter the estimate uses the good views and is as accurate as their
+    plain DLT, the swapped ones are dropped; a threshold below it keeps few views and is
+    worse."""
+    rng = np.random.default_rng(3)
+    world = rng.uniform(-0.3, 0.3, (200, 3))
+    cams = _cameras(8)
+    proj = np.stack([projection_matrix(c) for c in cams])
+    pts = np.stack([c.project(world)[0] for c in cams]) + rng.normal(0, 6.0, (8, 200, 2))
+    pts[[1, 6], :50] += 90.0  # a swapped detection in two views for the first 50 points
+    conf = np.ones(pts.shape[:2])
+    out = triangulate(pts, conf, proj, max_error_px=20.0)
+    err = np.linalg.norm(out.points - world, axis=1)
+    oracle_w = conf.copy()
+    oracle_w[[1, 6], :50] = 0.0  # the DLT of exactly the good views
+    oracle = np.linalg.norm(dlt(pts, oracle_w, proj) - world, axis=1)
+    assert np.median(err) < 1.2 * np.median(oracle), (np.median(err), np.median(oracle))
+    assert not out.used[[1, 6], :50].any()
+    assert out.used[:, 50:].sum(0).mean() > 7.5  # nearly every view of the clean points
+    tight = triangulate(pts, conf, proj, max_error_px=6.0)
+    assert out.used.sum() > 1.5 * tight.used.sum()
+    tight_err = np.linalg.norm(tight.points - world, axis=1)
+    assert np.median(tight_err) > 1.2 * np.median(err)

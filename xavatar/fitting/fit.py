@@ -10,6 +10,7 @@ priors.  Every stage minimises (L-BFGS or Adam)
       + λ_s2m ρ((s − v)·n_v) + λ_m2s ρ((v − q)·n_q)    scan → body and body → scan, point-to-plane
       + λ_pose ‖θ_body‖² + λ_hand ‖θ_hands‖² + λ_expr ‖ψ‖² + λ_jaw ‖θ_jaw‖² + λ_shape ‖Δβ‖²
       + λ_pen E_penetration                           vertices inside other parts' capsules
+      + λ_hand Σ_hands ρ(‖s − v‖) both ways           Chamfer around each hand (no match limit)
       + λ_t ‖Δᵏx‖² + λ_tr ‖Δᵏ⁻¹ω · lever‖²            a batch that is a sequence of frames:
                                                       differences of order k over time
 
@@ -57,6 +58,15 @@ class Stage:
     jaw_prior: float = 1e-2
     shape_prior: float = 1e-2
     penetration: float = 0.0
+    hand_surface: float = 0.0
+    """Weight of the hand-region Chamfer term (cm²): within a box around each fitted hand
+    (:attr:`Fitter.hand_margin`), every scan point to its nearest body vertex and every hand
+    vertex to its nearest scan point, point to point, with no distance limit inside the box.
+    The point-to-plane terms match only within ``max_match`` and with agreeing normals, so a
+    finger fitted curled into the palm never sees the scan of the straight finger it should
+    be; this term pulls it out."""
+    hand_sigma_cm: float = 4.0
+    """GMoF scale of the hand-region term."""
     optimizer: str = "lbfgs"
     """"lbfgs" (``iterations`` outer steps of up to 10 strong-Wolfe iterations; scan matches
     are refreshed once per outer step, so each step minimises a smooth energy) or "adam"."""
@@ -199,6 +209,8 @@ class Fitter:
         self.prior_weight = secondary_bone_weights(body)  # (J,)
         # part of each vertex for the surface terms: 0 body, 1 face (+ eyes/mouth), 2/3 hands
         self.part_of = torch.where(body.part_labels == 4, 1, body.part_labels).long()
+        self.hand_margin = 0.05  # metres around a fitted hand's box (a straight finger's reach)
+        self._hand_pairs: dict[int, list] = {}
 
     # ---- the pieces of the energy ---------------------------------------------------------
     def pose(self, state: FitState, vertices: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -224,9 +236,11 @@ class Fitter:
         total = vertices.new_zeros(())
         for b, scan in enumerate(scans):
             v, n = vertices[b], normals[b]
-            if self._refresh or b not in self._matches:
+            point_to_plane = stage.body_to_scan > 0 or stage.scan_to_body > 0
+            if point_to_plane and (self._refresh or b not in self._matches):
                 self._matches[b] = self._match(v.detach(), n, scan)
-            (m_idx, m_q), (s_idx, s_vi) = self._matches[b]
+            none = ((np.empty(0, int), np.empty(0, int)),) * 2
+            (m_idx, m_q), (s_idx, s_vi) = self._matches[b] if point_to_plane else none
             if stage.body_to_scan > 0 and len(m_idx):
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
@@ -236,7 +250,41 @@ class Fitter:
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
                 r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0
                 total = total + stage.scan_to_body * self._per_part(gmof(r * r, sigma), s_vi)
+            if stage.hand_surface > 0:
+                if self._refresh or b not in self._hand_pairs:
+                    self._hand_pairs[b] = self._match_hands(v.detach(), scan)
+                for s_pts, s_vi, h_vi, h_pts in self._hand_pairs[b]:
+                    sp = torch.from_numpy(s_pts).to(v)
+                    hp = torch.from_numpy(h_pts).to(v)
+                    d2 = ((sp - v[s_vi]) * 100.0).square().sum(-1)
+                    e2 = ((v[h_vi] - hp) * 100.0).square().sum(-1)
+                    total = total + stage.hand_surface * (
+                        gmof(d2, stage.hand_sigma_cm).mean() + gmof(e2, stage.hand_sigma_cm).mean()
+                    )
         return total / max(len(scans), 1)
+
+    def _match_hands(self, v: Tensor, scan: ScanTarget) -> list:
+        """Per hand: (scan points in the hand's box (N, 3), their nearest body vertex (N,),
+        the hand's vertices (H,), their nearest scan points (H, 3)); hands without scan
+        points in their box are skipped."""
+        vd = v.numpy().astype(np.float64)
+        out = []
+        for part in (2, 3):
+            hand = (self.part_of == part).nonzero().flatten().numpy()
+            if not len(hand):
+                continue
+            lo = vd[hand].min(0) - self.hand_margin
+            hi = vd[hand].max(0) + self.hand_margin
+            s_in = np.flatnonzero(((scan.points >= lo) & (scan.points <= hi)).all(1))
+            b_in = np.flatnonzero(((vd >= lo) & (vd <= hi)).all(1))
+            if len(s_in) < 10 or not len(b_in):
+                continue
+            s_pts = scan.points[s_in]
+            _, nearest_b = cKDTree(vd[b_in]).query(s_pts)
+            _, nearest_s = cKDTree(s_pts).query(vd[hand])
+            out.append((s_pts, torch.from_numpy(b_in[nearest_b]), torch.from_numpy(hand),
+                        s_pts[nearest_s]))  # fmt: skip
+        return out
 
     def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
         """Mean of per-pair values within each body part (body, face, each hand), summed: a
@@ -408,7 +456,8 @@ class Fitter:
             state.shape_offset.copy_((center + state.shape_offset).clamp(low, high) - center)
 
     def energy(self, state, stage, targets, confidence, scans) -> Tensor:
-        surface = bool(scans) and (stage.scan_to_body > 0 or stage.body_to_scan > 0)
+        surface = bool(scans) and (stage.scan_to_body > 0 or stage.body_to_scan > 0
+                                   or stage.hand_surface > 0)
         if not surface and stage.penetration == 0:  # landmarks only: pose the few vertices used
             vertices, joints = self.pose(state, self._lm_vertices)
             lm = self._lm_regressor(vertices, joints)

@@ -22,8 +22,9 @@ from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector
 from xavatar.register.locate import locate_landmarks
 from xavatar.register.views import render_views, view_cameras
 
-#: Bump when the calibration procedure changes (invalidates cached regressors).
-CALIBRATION_VERSION = 1
+#: Bump when the calibration procedure changes (invalidates cached regressors).  2: MSAC +
+#: IRLS triangulation, depth gate on the face only.
+CALIBRATION_VERSION = 2
 #: Views of the canonical body used for calibration (more than a registration uses).
 CALIBRATION_VIEWS = 12
 

@@ -13,15 +13,31 @@ class RegisterConfig:
     """Render height in pixels (width 9/16 of it); MediaPipe gains nothing above ~960."""
     iou_threshold: float = 0.3
     """Per view, both hands are dropped when their boxes overlap more than this (seed §1)."""
-    max_error_px: float = 8.0
-    """A view whose reprojection error for a landmark exceeds this is dropped for it."""
+    max_error_px: float = 20.0
+    """A view whose reprojection error for a landmark exceeds this (pixels at
+    ``image_height``) is dropped for it; the views within it are weighted by a Cauchy loss
+    of half this scale.  MediaPipe's body joints scatter by 5–20 px at 960 px."""
     shape_frames: int = 4
     """Frames used to estimate the shape (from --shape-from, else the first frames)."""
-    shape_rounds: int = 3
-    """Re-linearisations of the shape model during shape estimation."""
+    shape_rounds: int = 8
+    """At most this many re-linearisations of the shape model during shape estimation."""
+    shape_tolerance: float = 0.03
+    """Shape estimation stops after a round that lowers its energy by less than this
+    fraction."""
     iterations: float = 1.0
     """Scale of every stage's iteration count (0.5: faster, less accurate)."""
     warm_iterations: float = 0.6
     """Further scale of the stages of frames that start from the previous frame."""
+    finger_search: bool = True
+    """Before the hands stage, try a few curls per finger against the scan's hand region and
+    keep the best (:mod:`xavatar.fitting.hands`): detectors' fingers on curled hands are often
+    centimetres off, and gradient steps do not leave the basin they choose."""
+    hand_landmark_weight: float = 0.5
+    """Weight of the hand landmarks in the hands and face stages (body landmarks: 1).  Low:
+    there the scan around the hand knows the fingers better than the detector (measured on
+    the minimal synthetic subject: hand vertex error 14.9 / 13.4 mm at 3.0, 7.3 / 8.9 at 0.5
+    with the hand Chamfer below)."""
+    hand_surface: float = 2.0
+    """Weight of the hand-region Chamfer term in the hands and face stages (0: off)."""
     surface_samples: int = 6000
     """Scan points of the scan → body term per frame."""

@@ -41,6 +41,7 @@ from xavatar.data.xhumans import (
 )
 from xavatar.errors import DataError, RegistrationError
 from xavatar.fitting.fit import FitState, Fitter, ScanTarget, Stage
+from xavatar.fitting.hands import finger_chains, search_finger_curls
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
 from xavatar.io import require_empty_dir
@@ -56,14 +57,18 @@ _MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 
 
-def _stages(scale: float) -> list[Stage]:
-    """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²)."""
+def _stages(scale: float, hand_weight: float = 3.0, hand_surface: float = 0.0) -> list[Stage]:
+    """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
+
+    ``hand_weight``: the hand landmarks' weight in the hands and face stages;
+    ``hand_surface``: the hand-region Chamfer weight there (see :class:`Stage`)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
 
     body, hands, face = {"body": 1.0}, {"left_hand": 1.0, "right_hand": 1.0}, {"face": 1.0}
     allpts = {**body, **hands, **face}
+    late = {"body": 1.0, "left_hand": hand_weight, "right_hand": hand_weight}
     pose_free = ("global", "transl", "body")
     return [
         Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
@@ -73,10 +78,10 @@ def _stages(scale: float) -> list[Stage]:
               scan_to_body=2.0, body_to_scan=1.0,
               sigma_cm=3, pose_prior=1e-3, penetration=0.1),
         Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
-              {"body": 1.0, "left_hand": 3.0, "right_hand": 3.0, "face": 1.0}, scan_to_body=2.0,
+              {**late, "face": 1.0}, scan_to_body=2.0, hand_surface=hand_surface,
               body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
-              0.01, {"body": 1.0, "left_hand": 3.0, "right_hand": 3.0, "face": 3.0},
+              0.01, {**late, "face": 3.0}, hand_surface=hand_surface,
               scan_to_body=2.0, body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3,
               expression_prior=1e-2),
     ]  # fmt: skip
@@ -212,6 +217,7 @@ class Registrar:
         self.torso = np.array([LANDMARKS.index(n) for n in TORSO])
         self.bounds = (0.0, 1.0) if body.name == "anny" else (-5.0, 5.0)
         self.shape = body.subject_shape[0].detach().clone()
+        self.fingers = finger_chains(body) if config.finger_search else {}
         self._build(self.shape)
 
     def _build(self, shape: torch.Tensor) -> None:
@@ -249,6 +255,7 @@ class Registrar:
         state = self.fitter.align(self.fitter.initial_state(len(scans)), targets, conf, self.torso)
         state, log = self.fitter.run(state, _stages(self.config.iterations)[:2], targets, conf)
         logs = [log]
+        previous = float("inf")
         for _ in range(self.config.shape_rounds):
             state, log = self.fitter.run(state, _shape_stages(self.config.iterations), targets,
                                          conf, surfaces)  # fmt: skip
@@ -257,6 +264,12 @@ class Registrar:
             self.shape = shape.detach().clone()
             self._build(self.shape)  # re-linearise around the new shape
             state = replace(state, shape_offset=torch.zeros_like(state.shape_offset))
+            energy = log[-1]["energy_end"]
+            # converged: the round gained less than the tolerance (three fixed rounds stopped
+            # while the energy still fell by a third per round, 13 mm short on the stature)
+            if energy > previous * (1.0 - self.config.shape_tolerance):
+                break
+            previous = energy
         return {"shape": [round(float(s), 5) for s in self.shape], "frames": len(scans),
                 "stages": logs, "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
 
@@ -284,7 +297,21 @@ class Registrar:
         else:
             state = previous.detach()
             scale *= self.config.warm_iterations
-        state, log = self.fitter.run(state, _stages(scale), targets, conf, [scan])
+        c = self.config
+        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface)
+        split = [s.name for s in stages].index("hands")
+        state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
+        if self.fingers:
+            t_search = time.perf_counter()
+            rotations, found = search_finger_curls(
+                self.fitter, state.rotations, state.transl, state.expression,
+                state.shape_offset, scan.points, self.fingers,
+            )  # fmt: skip
+            state.rotations = rotations
+            log.append({"stage": "finger_search", **found,
+                        "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
+        state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
+        log += late
         with torch.no_grad():
             v, j = self.fitter.pose(state)
             lm = self.regressor(v, j)[0].numpy()

@@ -68,47 +68,56 @@ def triangulate(
     projections: np.ndarray,
     max_error_px: float = 8.0,
     min_views: int = 2,
+    refine_steps: int = 10,
 ) -> Triangulation:
     """Robust confidence-weighted triangulation of each landmark.
 
-    Every pair of views proposes a point (DLT); the proposal consistent with the most views
-    (reprojection error ≤ ``max_error_px``, counted with their confidences; ties: the smaller
-    mean error) wins, and the final point is the weighted DLT of its consistent views.  A
-    swapped or misplaced detection in some views is thus outvoted even when it is not the
-    single worst view.
+    Every pair of views proposes a point (DLT).  Each proposal is scored over *all* views by a
+    truncated quadratic (MSAC): Σ_v c_v min(e_v, τ)² with e_v its reprojection error and
+    τ = ``max_error_px``; the cheapest wins.  It is then refined by iteratively reweighted
+    DLT over the views within τ, each weighted c_v / (1 + (2 e_v / τ)²) (Cauchy), so that every
+    fair view counts and a swapped or misplaced detection (far beyond τ) does not.  τ must
+    exceed the detector's scatter: under a tighter one only a few views agree, often two
+    nearly opposite ones whose rays meet at a grazing angle (measured with MediaPipe on
+    synthetic scans at 960 px and τ = 8 px: elbows 9–15 cm off).
 
     points (V, L, 2) pixels (NaN = not detected), confidence (V, L) in [0, 1], projections
     (V, 3, 4).
     """
     v, n = confidence.shape
     weights = np.where(np.isfinite(points).all(-1), confidence, 0.0)
+    tau2 = float(max_error_px) ** 2
     pairs = [(a, b) for a in range(v) for b in range(a + 1, v)]
-    best_score = np.full(n, -1.0)
-    best_err = np.full(n, np.inf)
-    best_inliers = np.zeros((v, n), bool)
+    best_cost = np.full(n, np.inf)
+    world = np.full((n, 3), np.nan)
     for a, b in pairs:
         w = np.zeros_like(weights)
         w[[a, b]] = weights[[a, b]] > 0
         both = (w[a] > 0) & (w[b] > 0)
         if not both.any():
             continue
-        world = dlt(points, w, projections)
-        err = reprojection_errors(world, points, projections)  # (V, L)
-        inl = (weights > 0) & (err <= max_error_px) & both[None]
-        score = (weights * inl).sum(0)
-        mean_err = np.where(inl, err, 0).sum(0) / np.maximum(inl.sum(0), 1)
-        tie = (np.abs(score - best_score) <= 1e-9) & (mean_err < best_err)
-        better = both & ((score > best_score + 1e-9) | tie)
-        best_score[better], best_err[better] = score[better], mean_err[better]
-        best_inliers[:, better] = inl[:, better]
-    final_w = np.where(best_inliers, weights, 0.0)
-    world = dlt(points, final_w, projections)
+        proposal = dlt(points, w, projections)
+        err = reprojection_errors(proposal, points, projections)  # (V, L)
+        sq = np.where(weights > 0, np.minimum(np.nan_to_num(err, nan=np.inf) ** 2, tau2), 0.0)
+        cost = np.where(both & np.isfinite(proposal).all(1), (weights * sq).sum(0), np.inf)
+        better = cost < best_cost
+        best_cost[better] = cost[better]
+        world[better] = proposal[better]
+    final_w = np.zeros_like(weights)
+    for _ in range(max(1, refine_steps)):
+        found = np.isfinite(world).all(1)
+        err = reprojection_errors(np.where(found[:, None], world, 0.0), points, projections)
+        err = np.where(found[None], np.nan_to_num(err, nan=np.inf), np.inf)
+        final_w = np.where(err <= max_error_px, weights / (1.0 + 4.0 * err**2 / tau2), 0.0)
+        refined = dlt(points, final_w, projections)
+        keep = np.isfinite(refined).all(1)
+        world[keep] = refined[keep]
     used = final_w > 0
     ok = used.sum(0) >= min_views
-    err = reprojection_errors(world, points, projections)
+    err = reprojection_errors(np.nan_to_num(world), points, projections)
     with np.errstate(invalid="ignore"):
         mean_err = np.where(ok, np.where(used, err, 0).sum(0) / np.maximum(used.sum(0), 1), np.nan)
-        conf = np.where(ok, final_w.sum(0) / np.maximum(used.sum(0), 1), 0.0)
+        conf = np.where(ok, np.where(used, weights, 0).sum(0) / np.maximum(used.sum(0), 1), 0.0)
     world[~ok] = np.nan
     used[:, ~ok] = False
     return Triangulation(world, conf, mean_err, used)
