@@ -46,8 +46,9 @@ def test_finger_chains_curl_towards_the_palm(backend, anny_body, smplx_body):
         hand = (body.part_labels == part).numpy()
         # a full curl brings the four fingers' farthest points at least 3 cm closer to the
         # wrist (a fist), without moving anything but the hand
-        reach = lambda v: np.linalg.norm(v[hand] - wrist, axis=1).max()  # noqa: E731
-        assert reach(fist) < reach(flat) - 0.03, (side, reach(flat), reach(fist))
+        reach_flat = np.linalg.norm(flat[hand] - wrist, axis=1).max()
+        reach_fist = np.linalg.norm(fist[hand] - wrist, axis=1).max()
+        assert reach_fist < reach_flat - 0.03, (side, reach_flat, reach_fist)
         assert np.abs(fist[~hand] - flat[~hand]).max() < 1e-5
 
 
@@ -59,7 +60,8 @@ def test_search_recovers_known_curls_and_the_chamfer_term_refines(anny_body):
     truth_levels = [1, 0, 4, 4, 2]  # a "point"-like hand: index straight, middle/ring curled
     truth = torch.zeros(1, j, 3)
     for f, level in zip(fingers, truth_levels, strict=True):
-        truth[0, f.bones] = torch.from_numpy(f.axes * (f.limits * CURL_LEVELS[level])[:, None]).float()
+        curl = f.axes * (f.limits * CURL_LEVELS[level])[:, None]
+        truth[0, f.bones] = torch.from_numpy(curl).float()
     scan_v = _posed(fitter, truth)
     zero = torch.zeros(1, 3)
     expr = torch.zeros(1, fitter.poser.expression_basis.shape[0])

@@ -147,7 +147,7 @@ def search_finger_curls(
         others[hand.numpy()] = False
         fixed = v_all[others]
 
-        def energy(r: Tensor) -> float:
+        def energy(r: Tensor, hand=hand, fixed=fixed, scan_pts=scan_pts, tree_s=tree_s) -> float:
             with torch.no_grad():
                 v, _ = fitter.poser(r, transl, expression, shape_offset, hand)
             return _chamfer(v[0].numpy().astype(np.float64), fixed, scan_pts, tree_s, truncate)
@@ -165,7 +165,8 @@ def search_finger_curls(
                     rot[0, finger.bones] = trial.to(rot)
                     e = energy(rot)
                     if e < best - 1e-9:
-                        best, best_rot, chosen[f], changed = e, rot[0, finger.bones].clone(), level, True
+                        best, best_rot = e, rot[0, finger.bones].clone()
+                        chosen[f], changed = level, True
                 rot[0, finger.bones] = best_rot
             if not changed:
                 break

@@ -7,6 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector, filter_hands
+from xavatar.register.triangulate import projection_matrix, triangulate, visible_in
+from xavatar.render.camera import Camera
+from xavatar.render.raycast import RenderOutput
 
 #: Landmarks whose views are gated by the rendered depth: the face (MediaPipe reports a face on
 #: the back of the head with full visibility).  Joints of the body and hands are not gated: a
@@ -14,12 +17,11 @@ from xavatar.register.detect import LANDMARK_GROUPS, LANDMARKS, Detector, filter
 #: dropping those views left hips and elbows with two nearly opposite views (measured: body
 #: landmarks 27 → 25 mm mean error without the gate on them).
 DEPTH_GATED: np.ndarray = np.array(
-    [n.startswith(("face_", "nose", "left_eye", "right_eye", "left_ear", "right_ear", "mouth_"))
-     for n in LANDMARKS]
+    [
+        n.startswith(("face_", "nose", "left_eye", "right_eye", "left_ear", "right_ear", "mouth_"))
+        for n in LANDMARKS
+    ]
 )
-from xavatar.register.triangulate import projection_matrix, triangulate, visible_in
-from xavatar.render.camera import Camera
-from xavatar.render.raycast import RenderOutput
 
 
 @dataclass
