@@ -3,6 +3,7 @@ recovering a known pose, the penetration term."""
 
 import numpy as np
 import torch
+import trimesh
 
 from tests.conftest import random_params
 from xavatar.fitting.fit import Fitter, ScanTarget, Stage, gmof, kabsch
@@ -141,3 +142,29 @@ def test_joint_landmarks_rotating_mask_and_temporal_terms(anny_body):
     (e_plain, j_plain), (e_smooth, j_smooth) = results["plain"], results["temporal"]
     # measured: error 11.6 → 6.5 mm, jerk 46.8 → 3.2 mm/frame³
     assert e_smooth < 0.8 * e_plain and j_smooth < 0.3 * j_plain, results
+
+
+def test_clothing_side_residuals_use_the_small_scale(anny_body):
+    """A scan 3 cm outside the body (clothing) pulls with the clothing scale; a scan 3 cm
+    inside it (body sticking out) mostly with the full scale, whatever the clothing scale."""
+    body = anny_body
+    reg, v, _ = _landmarks(body)
+    fitter = Fitter(body, Poser(body), reg, {"all": np.arange(3)})
+    verts = torch.from_numpy(v).float()[None]
+    mesh = trimesh.Trimesh(v, body.faces.numpy(), process=False)
+    normals = torch.from_numpy(np.asarray(mesh.vertex_normals)).float()
+    energies = {}
+    for side, sign in (("out", 1.0), ("in", -1.0)):
+        shifted = (verts[0] + sign * 0.03 * normals).numpy()
+        scan = ScanTarget.from_mesh(shifted, body.faces.numpy(), 3000)
+        for cs in (None, 1.0):
+            stage = Stage("s", ("body",), 1, scan_to_body=1.0, body_to_scan=1.0, sigma_cm=3,
+                          clothing_sigma_cm=cs)  # fmt: skip
+            fitter._refresh = True
+            energies[side, cs] = float(fitter.surface_energy(verts, [scan], stage, 3.0))
+    # by hand: 3 cm residuals, ρ = σ² r² / (σ² + r²) = 4.5 at σ 3, 0.9 at σ 1 (per part mean)
+    assert energies["out", 1.0] < 0.3 * energies["out", None]
+    # inwards most residuals keep the full scale (pairs in folds such as the armpits and
+    # between the fingers can land on the other side)
+    assert energies["in", 1.0] > 0.75 * energies["in", None], energies
+    assert energies["out", None] > 0 and energies["in", None] > 0

@@ -65,6 +65,11 @@ class Stage:
     The point-to-plane terms match only within ``max_match`` and with agreeing normals, so a
     finger fitted curled into the palm never sees the scan of the straight finger it should
     be; this term pulls it out."""
+    clothing_sigma_cm: float | None = None
+    """GMoF scale of the point-to-plane residuals on the clothing side, where the scan lies
+    outside the body (None: ``sigma_cm`` both ways).  Small: clothing a few centimetres out
+    stops pulling the body (and its shape) outwards, while body that sticks out of the scan
+    is still pulled in at the full scale; a bare-skin scan has residuals near 0 either way."""
     hand_sigma_cm: float = 4.0
     """GMoF scale of the hand-region term."""
     optimizer: str = "lbfgs"
@@ -244,12 +249,14 @@ class Fitter:
             if stage.body_to_scan > 0 and len(m_idx):
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
-                r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0
-                total = total + stage.body_to_scan * self._per_part(gmof(r * r, sigma), m_idx)
+                r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0  # > 0: body outside the scan
+                rho = self._one_sided(r, r < 0, sigma, stage.clothing_sigma_cm)
+                total = total + stage.body_to_scan * self._per_part(rho, m_idx)
             if stage.scan_to_body > 0 and len(s_idx):
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
-                r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0
-                total = total + stage.scan_to_body * self._per_part(gmof(r * r, sigma), s_vi)
+                r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0  # > 0: scan outside the body
+                rho = self._one_sided(r, r > 0, sigma, stage.clothing_sigma_cm)
+                total = total + stage.scan_to_body * self._per_part(rho, s_vi)
             if stage.hand_surface > 0:
                 if self._refresh or b not in self._hand_pairs:
                     self._hand_pairs[b] = self._match_hands(v.detach(), scan)
@@ -285,6 +292,13 @@ class Fitter:
             out.append((s_pts, torch.from_numpy(b_in[nearest_b]), torch.from_numpy(hand),
                         s_pts[nearest_s]))  # fmt: skip
         return out
+
+    @staticmethod
+    def _one_sided(r: Tensor, clothing: Tensor, sigma: float, clothing_sigma: float | None):
+        """GMoF of residuals r (cm) with scale ``clothing_sigma`` where ``clothing``."""
+        if clothing_sigma is None:
+            return gmof(r * r, sigma)
+        return torch.where(clothing, gmof(r * r, clothing_sigma), gmof(r * r, sigma))
 
     def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
         """Mean of per-pair values within each body part (body, face, each hand), summed: a

@@ -23,8 +23,8 @@ from xavatar.register.locate import locate_landmarks
 from xavatar.register.views import render_views, view_cameras
 
 #: Bump when the calibration procedure changes (invalidates cached regressors).  2: MSAC +
-#: IRLS triangulation, depth gate on the face only.
-CALIBRATION_VERSION = 2
+#: IRLS triangulation, depth gate on the face only.  4: smooth shading of the views (one ring).
+CALIBRATION_VERSION = 4
 #: Views of the canonical body used for calibration (more than a registration uses).
 CALIBRATION_VIEWS = 12
 

@@ -34,6 +34,38 @@ def view_cameras(
     return [Camera(k, e, image_width, image_height) for e in ext]
 
 
+#: The shading normals of a scan are averaged over this many times each vertex's mean edge
+#: length, within the bounds below (metres): about one ring of faces.
+SHADING_RINGS = 1.0
+SHADING_RADIUS = (0.002, 0.015)
+
+
+def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals averaged (area-weighted) over the faces whose centroids lie
+    within about one ring of each vertex, so that scanner noise does not shade as speckle.
+    The radius follows the local edge length: a fixed 1.5 cm blurred the finely meshed face
+    (MediaPipe's face landmarks 4 → 10 mm off).  Spatial rather than topological, so UV-seam
+    duplicates get the same normal."""
+    from scipy.spatial import cKDTree
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    edges = mesh.edges_unique
+    length = mesh.edges_unique_length
+    total = np.zeros(len(vertices))
+    count = np.zeros(len(vertices))
+    for k in (0, 1):
+        np.add.at(total, edges[:, k], length)
+        np.add.at(count, edges[:, k], 1)
+    radius = np.clip(SHADING_RINGS * total / np.maximum(count, 1), *SHADING_RADIUS)
+    weighted = mesh.face_normals * mesh.area_faces[:, None]
+    tree = cKDTree(mesh.triangles_center)
+    out = np.asarray(mesh.vertex_normals, np.float64).copy()
+    for i, near in enumerate(tree.query_ball_point(vertices, radius)):
+        if near:
+            out[i] = weighted[near].sum(0)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
 def render_views(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -43,10 +75,14 @@ def render_views(
     atlas: np.ndarray | None = None,
 ) -> list[RenderOutput]:
     """Lambert-shaded renders of a mesh (atlas colours if given, else vertex colours, else
-    skin); shading gives the detector the shape cues a flat albedo lacks."""
+    skin); shading gives the detector the shape cues a flat albedo lacks.  Shaded smoothly
+    with :func:`smooth_normals`: with flat shading, 2 mm of scanner noise turned the skin into
+    speckle on which MediaPipe found the hands in 0–1 of 8 views and the face in 1–2."""
     mesh = trimesh.Trimesh(vertices, faces, process=False)
+    normals = smooth_normals(np.asarray(vertices, np.float64), np.asarray(faces))
     if vertex_colors is None and atlas is None:
         vertex_colors = np.broadcast_to(np.array(SKIN, np.uint8), (len(vertices), 3))
     white = (255, 255, 255)
     return [render_mesh(mesh, cam, vertex_colors=vertex_colors, face_uvs=face_uvs, atlas=atlas,
-                        shading="lambert", background=white) for cam in cameras]  # fmt: skip
+                        shading="lambert", background=white, shading_normals=normals)
+            for cam in cameras]  # fmt: skip

@@ -53,13 +53,16 @@ def render_mesh(
     atlas: np.ndarray | None = None,
     shading: str = "none",
     background: tuple[int, int, int] = (0, 0, 0),
+    shading_normals: np.ndarray | None = None,
 ) -> RenderOutput:
     """Render one view of ``mesh``.
 
     Colour comes from ``atlas`` sampled at ``face_uvs`` (F, 3, 2) if both are given, else from
     ``vertex_colors`` (V, 3|4) uint8 (default: the mesh's own vertex colours, else grey), both
     interpolated barycentrically.  ``shading``: "none" (albedo, what RGB-D training wants) or
-    "lambert" (headlight, for looking at results).
+    "lambert" (headlight, for looking at results), from the face normals or, if given, from
+    ``shading_normals`` (V, 3) interpolated barycentrically (smooth shading).  The returned
+    ``normal`` is always the face normal.
     """
     if shading not in ("none", "lambert"):
         raise XAvatarError(f"unknown shading {shading!r}; use 'none' or 'lambert'")
@@ -91,7 +94,11 @@ def render_mesh(
         n = mesh.face_normals[tri]
         n = np.where((np.einsum("ij,ij->i", n, dirs[ray]) > 0)[:, None], -n, n)
         if shading == "lambert":
-            rgb = rgb * (0.25 + 0.75 * np.abs(np.einsum("ij,ij->i", n, dirs[ray])))[:, None]
+            sn = n
+            if shading_normals is not None:
+                sn = (np.asarray(shading_normals)[mesh.faces[tri]] * bary[:, :, None]).sum(1)
+                sn = sn / np.maximum(np.linalg.norm(sn, axis=1, keepdims=True), 1e-12)
+            rgb = rgb * (0.25 + 0.75 * np.abs(np.einsum("ij,ij->i", sn, dirs[ray])))[:, None]
         color[ray] = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
         cam = loc @ camera.extrinsic[:3, :3].T + camera.extrinsic[:3, 3]
         depth[ray] = cam[:, 2]
