@@ -32,6 +32,8 @@ from xavatar.body.pose import bone_fields
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
 
+#: Empty (body → scan, scan → body) pairs: a stage without point-to-plane terms.
+_NO_PAIRS = ((np.empty(0, int), np.empty(0, int)),) * 2
 #: What a stage can free: rotation groups (by BodyParams field), translation, expression, shape.
 FREE = ("global", "transl", "body", "left_hand", "right_hand", "jaw", "eyes", "expression",
         "shape")  # fmt: skip
@@ -131,6 +133,16 @@ class ScanTarget:
         return ScanTarget(np.asarray(vertices, np.float64), normals, np.sort(pick))
 
 
+def box_around(points: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners (3,) of the axis-aligned box of points (N, 3) grown by ``margin``."""
+    return points.min(0) - margin, points.max(0) + margin
+
+
+def in_box(points: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N,) bool: points (N, 3) inside the box (lo, hi)."""
+    return ((points >= box[0]) & (points <= box[1])).all(1)
+
+
 def gmof(squared: Tensor, sigma: float) -> Tensor:
     """Geman-McClure ρ of squared residuals: σ² r² / (σ² + r²) (≈ r² near 0, → σ² far)."""
     s2 = sigma * sigma
@@ -214,6 +226,9 @@ class Fitter:
         self.prior_weight = secondary_bone_weights(body)  # (J,)
         # part of each vertex for the surface terms: 0 body, 1 face (+ eyes/mouth), 2/3 hands
         self.part_of = torch.where(body.part_labels == 4, 1, body.part_labels).long()
+        #: (H,) vertex indices of each hand (the hand-region term, the finger search)
+        self.hand_vertices = {side: (self.part_of == part).nonzero().flatten()
+                              for side, part in (("left_hand", 2), ("right_hand", 3))}  # fmt: skip
         self.hand_margin = 0.05  # metres around a fitted hand's box (a straight finger's reach)
         self._hand_pairs: dict[int, list] = {}
 
@@ -244,8 +259,7 @@ class Fitter:
             point_to_plane = stage.body_to_scan > 0 or stage.scan_to_body > 0
             if point_to_plane and (self._refresh or b not in self._matches):
                 self._matches[b] = self._match(v.detach(), n, scan)
-            none = ((np.empty(0, int), np.empty(0, int)),) * 2
-            (m_idx, m_q), (s_idx, s_vi) = self._matches[b] if point_to_plane else none
+            (m_idx, m_q), (s_idx, s_vi) = self._matches[b] if point_to_plane else _NO_PAIRS
             if stage.body_to_scan > 0 and len(m_idx):
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
@@ -276,21 +290,17 @@ class Fitter:
         points in their box are skipped."""
         vd = v.numpy().astype(np.float64)
         out = []
-        for part in (2, 3):
-            hand = (self.part_of == part).nonzero().flatten().numpy()
+        for hand in self.hand_vertices.values():
             if not len(hand):
                 continue
-            lo = vd[hand].min(0) - self.hand_margin
-            hi = vd[hand].max(0) + self.hand_margin
-            s_in = np.flatnonzero(((scan.points >= lo) & (scan.points <= hi)).all(1))
-            b_in = np.flatnonzero(((vd >= lo) & (vd <= hi)).all(1))
-            if len(s_in) < 10 or not len(b_in):
+            box = box_around(vd[hand.numpy()], self.hand_margin)
+            s_pts = scan.points[in_box(scan.points, box)]
+            b_in = np.flatnonzero(in_box(vd, box))
+            if len(s_pts) < 10 or not len(b_in):
                 continue
-            s_pts = scan.points[s_in]
             _, nearest_b = cKDTree(vd[b_in]).query(s_pts)
-            _, nearest_s = cKDTree(s_pts).query(vd[hand])
-            out.append((s_pts, torch.from_numpy(b_in[nearest_b]), torch.from_numpy(hand),
-                        s_pts[nearest_s]))  # fmt: skip
+            _, nearest_s = cKDTree(s_pts).query(vd[hand.numpy()])
+            out.append((s_pts, torch.from_numpy(b_in[nearest_b]), hand, s_pts[nearest_s]))
         return out
 
     @staticmethod

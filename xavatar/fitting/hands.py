@@ -23,6 +23,7 @@ from torch import Tensor
 
 from xavatar.body.base import BodyModel
 from xavatar.body.pose import bone_fields
+from xavatar.fitting.fit import box_around, in_box
 
 #: Anatomical flexion ranges (rad) of a finger's three joints (proximal → distal), and the
 #: thumb's, which bends far less towards the palm.
@@ -128,22 +129,18 @@ def search_finger_curls(
     the lowest truncated Chamfer; ``passes`` sweeps over the fingers."""
     rot = rotations.detach().clone()
     report: dict = {}
-    part_of = fitter.part_of
     with torch.no_grad():
         v_all, _ = fitter.poser(rot, transl, expression, shape_offset)
     v_all = v_all[0].numpy().astype(np.float64)
-    for side, part in (("left_hand", 2), ("right_hand", 3)):
-        if side not in fingers:
+    for side, hand in fitter.hand_vertices.items():
+        if side not in fingers or not len(hand):
             continue
-        hand = (part_of == part).nonzero().flatten()
-        hv = v_all[hand.numpy()]
-        lo, hi = hv.min(0) - margin, hv.max(0) + margin
-        in_box = ((scan_points >= lo) & (scan_points <= hi)).all(1)
-        if in_box.sum() < 20:
+        box = box_around(v_all[hand.numpy()], margin)
+        scan_pts = scan_points[in_box(scan_points, box)]
+        if len(scan_pts) < 20:
             continue
-        scan_pts = scan_points[in_box]
         tree_s = cKDTree(scan_pts)
-        others = ((v_all >= lo) & (v_all <= hi)).all(1)
+        others = in_box(v_all, box)
         others[hand.numpy()] = False
         fixed = v_all[others]
 

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from xavatar.render.camera import Camera, orbit_cameras
 from xavatar.render.raycast import RenderOutput, render_mesh
@@ -46,8 +47,6 @@ def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     The radius follows the local edge length: a fixed 1.5 cm blurred the finely meshed face
     (MediaPipe's face landmarks 4 → 10 mm off).  Spatial rather than topological, so UV-seam
     duplicates get the same normal."""
-    from scipy.spatial import cKDTree
-
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     edges = mesh.edges_unique
     length = mesh.edges_unique_length
@@ -58,11 +57,14 @@ def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         np.add.at(count, edges[:, k], 1)
     radius = np.clip(SHADING_RINGS * total / np.maximum(count, 1), *SHADING_RADIUS)
     weighted = mesh.face_normals * mesh.area_faces[:, None]
-    tree = cKDTree(mesh.triangles_center)
+    near = cKDTree(mesh.triangles_center).query_ball_point(vertices, radius)
+    sizes = np.fromiter((len(n) for n in near), int, len(near))
     out = np.asarray(mesh.vertex_normals, np.float64).copy()
-    for i, near in enumerate(tree.query_ball_point(vertices, radius)):
-        if near:
-            out[i] = weighted[near].sum(0)
+    has = sizes > 0  # else the vertex keeps its own normal
+    if has.any():  # one segmented sum over all neighbour lists
+        flat = np.concatenate([n for n in near if n]).astype(int)
+        starts = np.concatenate([[0], np.cumsum(sizes[has])[:-1]])
+        out[has] = np.add.reduceat(weighted[flat], starts, axis=0)
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
