@@ -9,19 +9,21 @@ from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject, read_scan_pkl
 from xavatar.errors import XAvatarError
 from xavatar.methods import load_run
-from xavatar.methods.smplx_d import METHOD, SmplxDConfig, fit_displacements
+from xavatar.methods.smplx_d import METHOD, SmplxDConfig
 from xavatar.run import read_run_record
+from xavatar.train.displacements import fit_displacements
 
 
 def test_minimal_subject_needs_no_offsets(minimal_subject):
     subject = Subject.open(minimal_subject)
     body = open_subject_body(subject, None, None)
-    offsets, colors, count = fit_displacements(subject, body)
+    offsets, colors, count, spread = fit_displacements(subject, body)
     assert (count == len(subject.all_takes("train")[0].frames)).all()
     norm = np.linalg.norm(offsets, axis=1)
     # the scan is the body surface, minus the tongue (226 vertices inside the closed mouth,
     # whose closest scan point is the mouth cavity a few millimetres away)
     assert (norm > 2e-4).sum() <= 226 and norm.max() < 0.01
+    assert np.percentile(spread, 99) < 1e-3  # the same offset in every frame
     assert colors.min() >= 0 and colors.max() <= 1 and colors.std() > 0.05  # baked texture
 
 

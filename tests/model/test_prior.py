@@ -92,3 +92,31 @@ def test_expression_prior_follows_the_body_models_expressions(anny_body):
     zero = torch.zeros_like(psi)
     assert torch.equal(prior(out, x, zero), prior(out, x))
     assert (prior(out, x, psi) - prior(out, x)).abs().max() > 0.5  # logits per 300/m
+
+
+def test_displaced_prior_is_the_clothed_surface(prior, anny_body):
+    """The ``displaced`` prior's zero level is the body moved by its per-vertex offsets (here
+    2 cm along the normals, a uniform garment), where the body prior reads 2 cm outside; the
+    same mesh overlapping itself still reads inside (winding number, not ray parity)."""
+    from dataclasses import replace
+
+    from xavatar.model.meshing import vertex_normals
+
+    cano = anny_body.canonical_vertices.detach().numpy()
+    normals = vertex_normals(cano, anny_body.faces.numpy())
+    clothed = cano + 0.02 * normals
+    cfg = replace(get_method("xavatar").config("quick").model, geometry_prior="displaced")
+    displaced = XAvatar(cfg, anny_body, prior_vertices=clothed).prior
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(cano), 2000, replace=False)
+    with torch.no_grad():
+        on_clothes = displaced.distance(torch.from_numpy(clothed[pick]).float()).numpy()
+        on_body = displaced.distance(torch.from_numpy(cano[pick]).float()).numpy()
+        naked = prior.distance(torch.from_numpy(clothed[pick]).float()).numpy()
+    # grid interpolation error: a few millimetres on the 2-3 cm body grid
+    assert np.median(np.abs(on_clothes)) < 0.004, np.median(np.abs(on_clothes))
+    assert np.median(on_body) < -0.008 and np.median(naked) > 0.012
+    # without prior vertices (a checkpoint about to be loaded) it is the body prior
+    plain = XAvatar(cfg, anny_body).prior
+    for a, b in zip(plain.sdf, prior.sdf, strict=True):
+        assert torch.equal(a, b)

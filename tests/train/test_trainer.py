@@ -24,7 +24,9 @@ def _rows(path):
 @pytest.mark.slow
 def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject, tmp_path):
     out = tmp_path / "run"
-    s = XAVATAR.fit(tiny_subject, out, small_config(train__steps=60, train__val_every=60))
+    # from the naked body's prior, so that there is geometry to learn (clothes, hair)
+    s = XAVATAR.fit(tiny_subject, out, small_config(train__steps=60, train__val_every=60,
+                                                    model__geometry_prior="body"))  # fmt: skip
     rows = _rows(out / "log.csv")
     losses = [float(r["total"]) for r in rows]
     assert sum(losses[-8:]) / 8 < 0.8 * sum(losses[:8]) / 8
@@ -34,6 +36,18 @@ def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject,
     assert rows[-1]["rgb"] != "nan"  # the colour loss switched on at rgb_start
     model, record = load_run(out)  # the run folder alone rebuilds the avatar
     assert model.step == 60 and record.body.name == "anny" and record.method == "xavatar"
+
+
+def test_displaced_prior_starts_from_the_clothed_body(tiny_subject, tmp_path):
+    """The quick preset's prior is the body plus the clothing offsets fitted to the train
+    scans: at step 0 its held-out occupancy accuracy beats the naked body's."""
+    start = {}
+    for prior in ("body", "displaced"):
+        out = tmp_path / prior
+        XAVATAR.fit(tiny_subject, out, small_config(train__steps=1, train__val_every=100,
+                                                    model__geometry_prior=prior))  # fmt: skip
+        start[prior] = float(_rows(out / "val.csv")[0]["occupancy_accuracy"])
+    assert start["displaced"] > start["body"] + 0.02, start
 
 
 def test_resume_continues_exactly(tiny_subject, tmp_path):
@@ -276,3 +290,42 @@ def test_a_killed_run_resumes_and_logs_every_step_once(tiny_subject, tmp_path):
     assert subprocess.run([*cmd, *args, "--resume"], env=env, capture_output=True).returncode == 0
     steps = [int(r["step"]) for r in _rows(out / "log.csv")]
     assert steps == list(range(12)) and int(load_checkpoint(out)["step"]) == 12
+
+
+@pytest.mark.parametrize("color_starts", [True, False])
+def test_snarf_colour_samples_search_from_the_registration(tiny_subject, anny_body,
+                                                           color_starts):  # fmt: skip
+    """SNARF's occupancy samples search from all bones (no registration starts); its colour
+    samples start from the registration with ``color_registration_starts`` (the quick
+    preset), from all bones without it."""
+    from xavatar.data.xhumans import Subject
+    from xavatar.model.avatar import XAvatar
+    from xavatar.train.data import load_frames, sample_batch
+    from xavatar.train.losses import BodyPriors
+    from xavatar.train.rig import make_rig
+    from xavatar.train.trainer import TrainStep
+
+    cfg = small_config("snarf", train__color_registration_starts=color_starts)
+    assert not cfg.train.registration_starts and cfg.train.color_points == 100
+    avatar = XAvatar(cfg.model, anny_body)
+    step = TrainStep(avatar, BodyPriors(anny_body, rig=make_rig(anny_body, cfg.train.rig)),
+                     cfg.train)  # fmt: skip
+    frames = load_frames(Subject.open(tiny_subject), "train", anny_body)[:2]
+    c = cfg.train
+    batch = sample_batch(frames, c.points_per_frame, c.sigma, np.random.default_rng(0), False,
+                         c.normal_points, c.color_points, c.uniform_fraction, c.uniform_pad,
+                         color_by_part=False)  # fmt: skip
+    calls, query = [], avatar.query
+
+    def spy(xd, *args, starts=None, **kwargs):
+        calls.append((xd.shape[1], starts is not None and bool(torch.isfinite(starts).any())))
+        return query(xd, *args, starts=starts, **kwargs)
+
+    avatar.query = spy
+    cond = torch.stack([f.cond for f in frames])
+    tfs = torch.stack([f.tfs for f in frames])
+    terms = step(batch, cond, tfs, step=c.rgb_start)
+    assert torch.isfinite(terms["rgb"])
+    by_size = dict(calls)
+    assert by_size[c.points_per_frame] is False  # occupancy samples: all bones
+    assert by_size[c.color_points] is color_starts

@@ -21,20 +21,17 @@ from typing import Annotated, Literal
 
 import numpy as np
 import torch
-import trimesh
 import tyro
-from scipy.spatial import cKDTree
 
-from xavatar.body.base import BodyModel, BodyParams
-from xavatar.data.params import read_take_params
+from xavatar.body.base import BodyParams
 from xavatar.data.subject_body import open_subject_body
-from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
 from xavatar.io import require_empty_dir
 from xavatar.methods.base import MethodPreset, PosedMesh, copy_config, pick_preset
-from xavatar.model.displaced import DisplacedBody, vertex_rotations
-from xavatar.progress import Progress
+from xavatar.model.displaced import DisplacedBody
 from xavatar.run import BodySpec, RunRecord, build_body, write_run_record
+from xavatar.train.displacements import fit_displacements
 
 log = logging.getLogger(__name__)
 DISPLACEMENTS_FILE = "displacements.npz"
@@ -65,52 +62,6 @@ class SmplxDFitArgs:
     """Folder with SMPLX_<GENDER>.npz (smplx subjects)."""
     force: bool = False
     """Overwrite a non-empty OUT."""
-
-
-def fit_displacements(
-    subject: Subject,
-    body: BodyModel,
-    split: str = "train",
-    max_offset: float = 0.1,
-    every: int = 1,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean rest-space offsets (V, 3), colours (V, 3) in [0, 1] and per-vertex frame counts."""
-    n = body.num_vertices
-    sum_d = np.zeros((n, 3))
-    sum_c = np.zeros((n, 3))
-    count = np.zeros(n)
-    takes = subject.all_takes(split)
-    total = sum(len(t.frames[::every]) for t in takes)
-    bar = Progress(desc="smplx-d fit", total=total, unit="frame")
-    for take in takes:
-        params = read_take_params(take, body)
-        with torch.no_grad():
-            out = body(params)
-            rot = vertex_rotations(body, out.rest_transforms).double()
-        for i, frame in enumerate(take.frames):
-            if i % every:
-                continue
-            scan = read_scan_pkl(take.mesh_file(frame))
-            mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
-            v = out.vertices[i].double().numpy()
-            closest, dist, _ = trimesh.proximity.closest_point(mesh, v)
-            ok = dist < max_offset
-            d_posed = torch.from_numpy(closest - v)
-            d_rest = torch.linalg.solve(rot[i], d_posed[..., None])[..., 0].numpy()
-            sum_d[ok] += d_rest[ok]
-            count += ok
-            colors = take.scan_colors(frame, scan)
-            if colors is not None:
-                nearest = cKDTree(scan.vertices).query(closest)[1]
-                sum_c[ok] += colors[nearest[ok]] / 255.0
-            else:
-                sum_c[ok] += 0.5
-            bar.update(1)
-    bar.close()
-    seen = np.maximum(count, 1)[:, None]
-    offsets = np.where(count[:, None] > 0, sum_d / seen, 0.0)
-    colors = np.where(count[:, None] > 0, sum_c / seen, 0.5)
-    return offsets.astype(np.float32), colors.astype(np.float32), count.astype(np.int32)
 
 
 class DisplacedAnimatable:
@@ -172,7 +123,7 @@ class SmplxDMethod:
         subject = Subject.open(data)
         body_dir = Path(body_model_dir) if body_model_dir else None
         body_model = open_subject_body(subject, body, body_dir)
-        offsets, colors, count = fit_displacements(
+        offsets, colors, count, _ = fit_displacements(
             subject, body_model, max_offset=config.max_offset, every=config.every
         )
         gender = subject.gender if subject.gender in ("male", "female") else "neutral"

@@ -22,7 +22,9 @@ def snarf_config(base: NeuralConfig) -> NeuralConfig:
     cfg = copy_config(base)
     cfg.model = replace(cfg.model, condition="pose")
     # all-bone inits, never the registration's starts (those would give it X-Avatar's
-    # part knowledge, and more)
+    # part knowledge, and more); the quick preset's colour samples, which train only the
+    # texture field (our addition: SNARF has none), keep their registration starts
+    # (TrainConfig.color_registration_starts)
     cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0,
                         registration_starts=False)  # fmt: skip
     return cfg

@@ -2,9 +2,10 @@
 expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
-for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a body-SDF
-geometry prior that follows the body model's expressions, a texture feature grid, fewer points
-and steps, correspondence searches that start from the registration).  Each has an
+for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a
+geometry prior — the SDF of the body plus the clothing offsets fitted to the train scans —
+that follows the body model's expressions, a texture feature grid, fewer points and steps,
+correspondence searches that start from the registration).  Each has an
 RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
@@ -28,7 +29,7 @@ QUICK = NeuralConfig(
         color_skip=None,
         color_grid_channels=4,
         skinning="voxel",
-        geometry_prior="body",
+        geometry_prior="displaced",
         prior_expressions=True,
         support_distance=0.2,
         broyden_steps=30,
@@ -54,6 +55,7 @@ QUICK = NeuralConfig(
         val_points=3000,
         pose_decay_steps=400,
         registration_starts=True,
+        color_registration_starts=True,
     ),
 )
 
@@ -69,12 +71,15 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     # registration starts (issue 12), the texture feature grid, the expression prior, the
     # colour-sample count and the skinning total variation (issue 11) stay as they were in
     # RGB-D mode until they are measured there
+    # the displaced prior is fitted to scans, which RGB-D mode does not have
+    prior = "body" if cfg.model.geometry_prior == "displaced" else cfg.model.geometry_prior
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
-                        prior_expressions=False)  # fmt: skip
+                        prior_expressions=False, geometry_prior=prior)  # fmt: skip
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
+        color_registration_starts=False,
         lambda_tv=0.0, color_points=color_points or base.train.color_points,
         rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip

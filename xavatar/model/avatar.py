@@ -10,6 +10,7 @@ inside).  So max-pooling the score over correspondence candidates is the SDF's m
 normals and held-out checks are shared; the SDF losses read :meth:`XAvatar.canonical_sdf`.
 """
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -36,6 +37,10 @@ def sdf_from_score(score: Tensor) -> Tensor:
     return score / -SDF_SCALE
 
 
+#: Geometry priors: the MLP is a residual on a precomputed signed distance (model/prior.py).
+PRIORS = ("body", "displaced")
+
+
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
     """Voxel-grid boxes: the canonical body bbox, then both hands and the head."""
     body_res = cfg.prior_body_res if prior else cfg.voxel_body_res
@@ -59,7 +64,12 @@ class XAvatar(nn.Module):
     is not stored (build the avatar with the same body model to load a checkpoint).
     """
 
-    def __init__(self, cfg: ModelConfig, body: BodyModel) -> None:
+    def __init__(self, cfg: ModelConfig, body: BodyModel,
+                 prior_vertices: np.ndarray | None = None) -> None:  # fmt: skip
+        """``prior_vertices`` (V, 3): the canonical surface of the ``displaced`` geometry prior
+        (:func:`xavatar.train.displacements.canonical_displaced_vertices`); without them
+        the prior starts from the naked body, as when a checkpoint is about to be loaded
+        (its state holds the prior's distances)."""
         super().__init__()
         self.cfg = cfg
         cond_dim = body.condition_dim
@@ -77,17 +87,19 @@ class XAvatar(nn.Module):
         self.shape_net = ImplicitMLP(
             3, 1, cfg.shape_width, cfg.shape_depth, frequencies=cfg.frequencies, cond_dim=cond_dim,
             cond_embed=cfg.cond_embed, skip=cfg.shape_skip,
-            geometric_init=None if cfg.geometry_prior == "body" else cfg.geometry,
+            geometric_init=None if cfg.geometry_prior in PRIORS else cfg.geometry,
         )  # fmt: skip
         self.prior = None
-        if cfg.geometry_prior == "body":
+        if cfg.geometry_prior in PRIORS:
             # a residual on top of the body: default init, zero bias (a ±1 logit ≈ ±3 mm start)
             with torch.no_grad():
                 self.shape_net.layers[-1].bias.zero_()
             faces = body.faces.cpu().numpy()
             boxes = _part_boxes(body, cfg, prior=True)
             basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
-            self.prior = BodySDFPrior(body.canonical_vertices.detach().cpu().numpy(), faces,
+            if prior_vertices is None:
+                prior_vertices = body.canonical_vertices.detach().cpu().numpy()
+            self.prior = BodySDFPrior(np.asarray(prior_vertices, np.float32), faces,
                                       boxes, support=cfg.support_distance,
                                       expression_basis=basis, expression_box=boxes[-1])  # fmt: skip
         elif cfg.geometry_prior != "none":

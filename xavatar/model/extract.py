@@ -18,12 +18,14 @@ import torch
 from torch import Tensor
 
 from xavatar.model.avatar import XAvatar
-from xavatar.model.meshing import extract_mesh, largest_component
+from xavatar.model.meshing import extract_mesh, largest_component, remove_interior, vertex_normals
 
 MeshMode = Literal["track", "fast", "exact"]
 #: Where the texture field's normal input comes from: the posed mesh's vertex normals (cheap),
 #: or the field itself, −J⁻ᵀ∇f (two gradients per vertex: the reference).
 NormalSource = Literal["mesh", "field"]
+#: What happens to skinned surface inside another part of the posed avatar (fast / track).
+InteriorSurface = Literal["remove", "keep"]
 #: Canonical points coloured per texture-field call (memory bound).
 COLOR_CHUNK = 50_000
 
@@ -38,6 +40,7 @@ def posed_mesh(
     body_vertices: Tensor | None = None,
     normals: NormalSource = "mesh",
     tracker: "SurfaceTracker | None" = None,
+    interior: InteriorSurface = "remove",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The avatar's surface in one pose.
 
@@ -46,7 +49,11 @@ def posed_mesh(
     the sequence's :class:`SurfaceTracker` (``track`` mode; one per sequence, frames in order).
     ``normals``: the texture field's normal input (``"field"`` is the reference; ``"mesh"``
     uses the posed mesh's area-weighted vertex normals, the same surface's normal at a fraction
-    of the cost; measured in benchmarks/bench_animate.py).
+    of the cost; measured in benchmarks/bench_animate.py).  ``interior``: in ``fast`` and
+    ``track`` mode, "remove" drops the skinned surface that lies inside another part of the
+    posed avatar (:func:`~xavatar.model.meshing.remove_interior`: posed occupancy is the union
+    over correspondences, as ``exact`` mode's grid computes it); "keep" leaves the
+    self-intersecting skinned mesh as it is.
     Returns vertices (Nv, 3) float, faces (Nf, 3) int, colours (Nv, 3) uint8.
     """
     dev = avatar.bbox_min.device
@@ -78,6 +85,13 @@ def posed_mesh(
         xd = v
     else:
         raise ValueError(f"unknown mesh mode {mode!r}; use fast or exact")
+    if interior == "remove" and mode != "exact":  # exact mode's grid already is the union
+        xd, f, kept = remove_interior(np.asarray(xd), f)
+        if len(kept) < xc.shape[1]:
+            index = torch.from_numpy(kept).to(dev)
+            xc = xc[:, index]
+            if features is not None:
+                features = (features[0], features[1][:, index])
     colors = np.full((len(v), 3), 200, np.uint8)
     if len(v):
         if normals == "mesh":
@@ -109,18 +123,6 @@ def canonical_surface(
     lo, hi = avatar.bbox_min.cpu().numpy(), avatar.bbox_max.cpu().numpy()
     v, f, _ = extract_mesh(canonical, lo, hi, resolution)
     return largest_component(v, f)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) of a triangle mesh (outward for the
-    counter-clockwise faces marching cubes gives)."""
-    tri = vertices[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2·area
-    # each face's normal added to its three vertices (bincount: a single pass, unlike add.at)
-    idx = faces.reshape(-1)
-    n = np.stack([np.bincount(idx, np.repeat(face_n[:, c], 3), minlength=len(vertices))
-                  for c in range(3)], axis=1)  # fmt: skip
-    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 class SurfaceTracker:

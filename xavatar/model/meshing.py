@@ -77,3 +77,122 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
         return vertices, faces
     best = max(parts, key=lambda m: len(m.faces))
     return np.asarray(best.vertices, np.float32), np.asarray(best.faces, np.int64)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of a triangle mesh (outward for the
+    counter-clockwise faces marching cubes gives)."""
+    tri = vertices[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2·area
+    # each face's normal added to its three vertices (bincount: a single pass, unlike add.at)
+    idx = faces.reshape(-1)
+    n = np.stack([np.bincount(idx, np.repeat(face_n[:, c], 3), minlength=len(vertices))
+                  for c in range(3)], axis=1)  # fmt: skip
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+class WindingNumber:
+    """Winding numbers of a closed triangle mesh (V, 3) / (F, 3), for repeated queries.
+
+    Counted along a ray from each query point in +z: every triangle the ray crosses adds +1
+    where it faces +z (the ray leaves through it) and −1 where it faces −z.  Exact for a closed
+    mesh, self-intersecting ones included — inside one sheet 1, inside two overlapping sheets 2,
+    outside 0 — which a parity test (trimesh's ``contains``) is not: it calls the overlap of two
+    sheets outside.  Triangles are bucketed once on an xy grid, so each point tests only the
+    few whose xy bounding box covers its cell; points are jittered by 1e-7 m in xy so that no
+    ray runs exactly through an edge.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        tri = np.asarray(vertices, np.float64)[np.asarray(faces)]  # (F, 3, 3)
+        self.a, self.b, self.c = tri[:, 0], tri[:, 1], tri[:, 2]
+        a, b, c = self.a, self.b, self.c
+        # twice the signed xy area: > 0 where the face looks towards +z
+        ab, ac = b - a, c - a
+        self.nz = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+        self.empty = len(tri) == 0
+        if self.empty:
+            return
+        lo_xy, hi_xy = tri[..., :2].min(1), tri[..., :2].max(1)
+        self.origin = lo_xy.min(0)
+        self.cell = max(float(np.median(hi_xy - lo_xy)) * 2.0, 1e-6)
+        i0 = np.floor((lo_xy - self.origin) / self.cell).astype(np.int64)
+        i1 = np.floor((hi_xy - self.origin) / self.cell).astype(np.int64)
+        self.cols = int(i1[:, 1].max()) + 1
+        self.rows = int(i1[:, 0].max()) + 1
+        # every (cell, triangle) pair of the triangles' xy bounding boxes, sorted by cell
+        span = i1 - i0 + 1
+        counts = span[:, 0] * span[:, 1]
+        tri_of = np.repeat(np.arange(len(tri)), counts)
+        k = np.arange(len(tri_of)) - np.repeat(np.cumsum(counts) - counts, counts)
+        row = i0[tri_of, 0] + k // span[tri_of, 1]
+        key = row * self.cols + i0[tri_of, 1] + k % span[tri_of, 1]
+        order = np.argsort(key, kind="stable")
+        self.key, self.tri_of = key[order], tri_of[order]
+
+    def __call__(self, points: np.ndarray, chunk: int = 20_000) -> np.ndarray:
+        """Winding numbers (P,) int64 at points (P, 3)."""
+        points = np.asarray(points, np.float64).reshape(-1, 3).copy()
+        out = np.zeros(len(points), np.int64)
+        if self.empty or len(points) == 0:
+            return out
+        points[:, :2] += np.random.default_rng(0).uniform(-1e-7, 1e-7, (len(points), 2))
+        for s in range(0, len(points), chunk):
+            out[s : s + chunk] = self._count(points[s : s + chunk])
+        return out
+
+    def _count(self, p: np.ndarray) -> np.ndarray:
+        cell = np.floor((p[:, :2] - self.origin) / self.cell).astype(np.int64)
+        valid = (cell >= 0).all(1) & (cell[:, 0] < self.rows) & (cell[:, 1] < self.cols)
+        pkey = np.where(valid, cell[:, 0] * self.cols + cell[:, 1], -1)
+        first = np.searchsorted(self.key, pkey, "left")
+        n = np.where(valid, np.searchsorted(self.key, pkey, "right") - first, 0)
+        pt = np.repeat(np.arange(len(p)), n)
+        t = self.tri_of[np.repeat(first, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
+        q, ta, tb, tc = p[pt], self.a[t], self.b[t], self.c[t]
+        area = self.nz[t]
+        safe = np.where(area == 0, 1.0, area)
+        # barycentric coordinates of the point's xy in the triangle's xy projection
+        w_b = ((q[:, 0] - ta[:, 0]) * (tc[:, 1] - ta[:, 1])
+               - (q[:, 1] - ta[:, 1]) * (tc[:, 0] - ta[:, 0])) / safe  # fmt: skip
+        w_c = ((tb[:, 0] - ta[:, 0]) * (q[:, 1] - ta[:, 1])
+               - (tb[:, 1] - ta[:, 1]) * (q[:, 0] - ta[:, 0])) / safe  # fmt: skip
+        w_a = 1 - w_b - w_c
+        hit = (area != 0) & (w_a >= 0) & (w_b >= 0) & (w_c >= 0)
+        z = w_a * ta[:, 2] + w_b * tb[:, 2] + w_c * tc[:, 2]
+        above = hit & (z > q[:, 2])
+        return np.bincount(pt[above], np.sign(area[above]), len(p)).round().astype(np.int64)
+
+
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Winding numbers (P,) of the closed mesh (V, 3) / (F, 3) at points (P, 3)
+    (:class:`WindingNumber`, for one query)."""
+    return WindingNumber(vertices, faces)(points)
+
+
+def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-3
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Drop the faces of a self-intersecting closed mesh that lie inside another part of it.
+
+    A forward-skinned canonical surface overlaps itself where two canonical regions map to
+    the same posed place (e.g. the halves of a skirt skinned to each thigh when the legs
+    close).  The posed avatar is the union of those parts — posed occupancy is the maximum over
+    all canonical correspondences (SNARF, X-Avatar) — so surface lying inside another part is
+    not surface.  A vertex is interior when the point ``offset`` (m) outside it along its
+    normal has winding number ≥ 1; a face goes when two of its vertices are interior.
+    Returns the kept vertices (V', 3), faces (F', 3) re-indexed and the kept vertex indices
+    (V',) into the input.
+    """
+    vertices = np.asarray(vertices)
+    if len(faces) == 0:
+        return vertices, faces, np.arange(len(vertices))
+    probe = vertices + offset * vertex_normals(vertices, faces)
+    interior = winding_numbers(vertices, faces, probe) >= 1
+    keep_face = interior[faces].sum(1) < 2
+    if keep_face.all():
+        return vertices, faces, np.arange(len(vertices))
+    faces = faces[keep_face]
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[faces], used

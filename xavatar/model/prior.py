@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from xavatar.io import cache_dir
+from xavatar.model.meshing import WindingNumber
 from xavatar.model.skinning import VoxelGrids
 
 #: Logit per metre of signed distance (1 cm outside → logit −3).
@@ -77,12 +78,14 @@ class BodySDFPrior(nn.Module):
         mesh = trimesh.Trimesh(vertices, faces, process=False)
         surface = np.concatenate([mesh.sample(samples, seed=0), vertices])
         tree = cKDTree(surface)
+        # winding numbers, not ray parity: a displaced (clothed) body may overlap itself
+        winding = WindingNumber(vertices, faces)
         values = []
         for k in range(len(boxes)):
             pts = self.grids.centers(k).cpu().numpy()
             dist, _ = tree.query(pts, distance_upper_bound=TRUNCATION)
             dist = np.minimum(dist, TRUNCATION)  # truncated: far points are simply "outside"
-            inside = mesh.ray.contains_points(pts)
+            inside = winding(pts) >= 1
             values.append(
                 torch.from_numpy(np.where(inside, -dist, dist).astype(np.float32))[:, None]
             )

@@ -91,6 +91,14 @@ class TrainConfig:
     skinning of its nearest registration vertex (the body model's weights there), and uses the
     init-bone set only where that does not converge (our speed design: ~1 candidate per point
     instead of 5–53).  False: every point searches from its init bones (X-Avatar, SNARF)."""
+    color_registration_starts: bool = False
+    """Colour samples only: their (gradient-free) correspondence search starts from the
+    nearest registration vertex's inverse skinning, with the init-bone set only where that
+    does not converge — even in a method whose occupancy samples search from all their init
+    bones.  The colour loss trains the texture field alone on fixed correspondences, so this
+    changes no geometry or skinning; it makes the colour samples' search cost one candidate
+    per point instead of every bone's (SNARF's quick steps: 3.4 s with 1000 colour points
+    per frame searched from all bones)."""
     rig: Rig = "full"
     """Skinning supervision: "full" (the body model's weights and joints, fingers and face
     included: X-Avatar) or "body_only" (hands and face rigid, no finger/jaw/eye joint targets:
@@ -100,6 +108,17 @@ class TrainConfig:
     away from the body (:func:`xavatar.train.init.diffuse_weights`): loose clothing starts
     with a smooth blend of the bones around it.  0: the nearest body vertices' weights
     everywhere (X-Avatar's pre-training)."""
+    prior_fit_every: int = 4
+    """With the ``displaced`` geometry prior: every n-th train frame fits its clothing offsets
+    (the SMPLX+D fit, before the first step; ~1 s a frame)."""
+    prior_max_spread: float = 0.01
+    """Displaced prior: a vertex whose offsets vary across the frames by more than this (RMS,
+    m) keeps less of its mean offset, none from twice this — the garments that move with the
+    body (shirt, trousers, hair) enter the prior, loose ones (a skirt, whose closest point to a
+    thigh changes with every pose) are left to the network, on the naked body."""
+    prior_smoothing: int = 5
+    """Displaced prior: Laplacian smoothing steps of the offsets over the body mesh (after the
+    spread gate), so that the prior's surface is as smooth as the body's."""
     init_steps: int = 2000
     """Pre-training steps of geometry + skinning on the body model (seed §2.2; cached)."""
     log_every: int = 10

@@ -59,6 +59,11 @@ from xavatar.train.data import (
     sample_batch,
     sample_cloud_batch,
 )
+from xavatar.train.displacements import (
+    canonical_displaced_vertices,
+    fit_displacements,
+    smooth_on_mesh,
+)
 from xavatar.train.init import initialise
 from xavatar.train.poses import REFINED_DIR, PoseOffsets, write_refined_params
 from xavatar.train.rig import make_rig
@@ -95,10 +100,13 @@ class TrainStep(nn.Module):
         terms["total"] = sum(getattr(self.cfg, f"lambda_{k}") * v for k, v in terms.items())
         return terms
 
-    def _starts(self, points: Tensor, anchors: Tensor | None, tfs: Tensor) -> Tensor | None:
+    def _starts(self, points: Tensor, anchors: Tensor | None, tfs: Tensor,
+                use: bool | None = None) -> Tensor | None:  # fmt: skip
         """Search starts (B, N, 3) of ``points`` (B, N, 3) from their nearest registration
-        vertices ``anchors`` (B, N) (TrainConfig.registration_starts), else None."""
-        if not self.cfg.registration_starts or anchors is None:
+        vertices ``anchors`` (B, N) if ``use`` (default TrainConfig.registration_starts),
+        else None."""
+        use = self.cfg.registration_starts if use is None else use
+        if not use or anchors is None:
             return None
         weights = self.priors.vertex_weights[anchors]
         return self.avatar.deformer.starts_from_weights(points, tfs.detach(), weights)
@@ -186,9 +194,12 @@ class TrainStep(nn.Module):
                     diff = (normals - batch.surface_normals[:, :k]).pow(2).sum(-1)
                     terms["normal"] = diff[ok].mean()
             if use_rgb and batch.surface.shape[1] > k:
+                color_starts = part(slice(k, None))
+                if color_starts is None and c.color_registration_starts:
+                    color_starts = self._starts(batch.surface, batch.surface_anchors, tfs, True)
+                    color_starts = None if color_starts is None else color_starts[:, k:]
                 with torch.no_grad():
-                    surf = a.query(batch.surface[:, k:], cond, tfs, None,
-                                   starts=part(slice(k, None)))  # fmt: skip
+                    surf = a.query(batch.surface[:, k:], cond, tfs, None, starts=color_starts)
                 rgb = self._colors(surf["xc"], cond, tfs)
                 terms["rgb"] = L.color_loss(rgb, batch.surface_colors[:, k:], surf["converged"])
         return terms
@@ -340,11 +351,32 @@ class Trainer:
         self.poses: PoseOffsets | None = None
 
     # ---- setup ---------------------------------------------------------------------------
+    def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
+        """The canonical clothed surface of the ``displaced`` geometry prior, fitted to the
+        train scans (None for other priors, and when resuming: the checkpoint holds it)."""
+        if self.config.model.geometry_prior != "displaced" or self.resumed:
+            return None
+        if self.mode != "scan":
+            raise XAvatarError("the displaced geometry prior needs scans (--mode scan); "
+                               "use --model.geometry-prior body in RGB-D mode")  # fmt: skip
+        start = time.perf_counter()
+        fit = fit_displacements(subject, body, every=self.cfg.prior_fit_every)
+        tau = self.cfg.prior_max_spread
+        keep = np.clip(2 - fit.spread / tau, 0, 1) if tau > 0 else np.ones(len(fit.spread))
+        offsets = smooth_on_mesh(fit.offsets * keep[:, None], body.faces.cpu().numpy(),
+                                 self.cfg.prior_smoothing)  # fmt: skip
+        log.info("displaced prior: offsets fitted to every %d. train frame (mean %.1f mm; "
+                 "%.0f %% of the vertices keep them whole, %.0f %% not at all; %.1f s)",
+                 self.cfg.prior_fit_every, 1000 * float(np.linalg.norm(offsets, axis=1).mean()),
+                 100 * float((keep == 1).mean()), 100 * float((keep == 0).mean()),
+                 time.perf_counter() - start)  # fmt: skip
+        return canonical_displaced_vertices(body, offsets)
+
     def setup(self, body: BodyModel, subject: Subject) -> None:
         seed = self.record.seed
         torch.manual_seed(seed)  # network initialisation is part of the seeded run
         self.body, self.subject = body, subject
-        self.avatar = XAvatar(self.config.model, body)
+        self.avatar = XAvatar(self.config.model, body, self._prior_vertices(body, subject))
         torch.manual_seed(seed + self.rank)
         self.rng = np.random.default_rng(seed + self.rank)
         self.val_rng = np.random.default_rng(1234)

@@ -1,0 +1,108 @@
+"""Per-vertex clothing offsets fitted to a subject's train scans (seconds): the SMPLX+D
+baseline's model (:mod:`xavatar.methods.smplx_d`), and the clothed start of the neural
+avatars' ``displaced`` geometry prior (:class:`xavatar.model.prior.BodySDFPrior` over
+:func:`canonical_displaced_vertices`).
+
+Fitting: per training frame every posed registration vertex is matched to its closest point on
+the scan surface; the offset is rotated back to rest space with the vertex's blended rotation
+and averaged over frames (offsets longer than ``max_offset`` — a vertex whose closest scan
+point belongs to another limb — are left out of that frame's mean).
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from xavatar.body.base import BodyModel
+from xavatar.data.params import read_take_params
+from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.model.displaced import DisplacedBody, vertex_rotations
+from xavatar.progress import Progress
+
+
+class Displacements(NamedTuple):
+    """Per-vertex fit over the train frames."""
+
+    offsets: np.ndarray  # (V, 3) mean rest-space offset (m)
+    colors: np.ndarray  # (V, 3) mean scan colour in [0, 1]
+    frames: np.ndarray  # (V,) frames that matched the vertex
+    spread: np.ndarray  # (V,) RMS deviation (m) of the frames' offsets from their mean
+
+
+def fit_displacements(
+    subject: Subject,
+    body: BodyModel,
+    split: str = "train",
+    max_offset: float = 0.1,
+    every: int = 1,
+) -> Displacements:
+    """Mean rest-space offsets, colours, frame counts and offset spread per vertex."""
+    n = body.num_vertices
+    sum_d = np.zeros((n, 3))
+    sum_sq = np.zeros(n)
+    sum_c = np.zeros((n, 3))
+    count = np.zeros(n)
+    takes = subject.all_takes(split)
+    total = sum(len(t.frames[::every]) for t in takes)
+    bar = Progress(desc="smplx-d fit", total=total, unit="frame")
+    for take in takes:
+        params = read_take_params(take, body)
+        with torch.no_grad():
+            out = body(params)
+            rot = vertex_rotations(body, out.rest_transforms).double()
+        for i, frame in enumerate(take.frames):
+            if i % every:
+                continue
+            scan = read_scan_pkl(take.mesh_file(frame))
+            mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+            v = out.vertices[i].double().numpy()
+            closest, dist, _ = trimesh.proximity.closest_point(mesh, v)
+            ok = dist < max_offset
+            d_posed = torch.from_numpy(closest - v)
+            d_rest = torch.linalg.solve(rot[i], d_posed[..., None])[..., 0].numpy()
+            sum_d[ok] += d_rest[ok]
+            sum_sq[ok] += (d_rest[ok] ** 2).sum(1)
+            count += ok
+            colors = take.scan_colors(frame, scan)
+            if colors is not None:
+                nearest = cKDTree(scan.vertices).query(closest)[1]
+                sum_c[ok] += colors[nearest[ok]] / 255.0
+            else:
+                sum_c[ok] += 0.5
+            bar.update(1)
+    bar.close()
+    seen = np.maximum(count, 1)[:, None]
+    offsets = np.where(count[:, None] > 0, sum_d / seen, 0.0)
+    colors = np.where(count[:, None] > 0, sum_c / seen, 0.5)
+    spread = np.sqrt(np.maximum(sum_sq / seen[:, 0] - (offsets**2).sum(1), 0))
+    return Displacements(offsets.astype(np.float32), colors.astype(np.float32),
+                         count.astype(np.int32), spread.astype(np.float32))  # fmt: skip
+
+
+def canonical_displaced_vertices(body: BodyModel, offsets: np.ndarray) -> np.ndarray:
+    """The displaced body (body model + rest-space ``offsets`` (V, 3)) in the canonical pose:
+    vertices (V, 3) in the frame of ``body.canonical_vertices``."""
+    model = DisplacedBody(body, torch.as_tensor(offsets), torch.zeros(body.num_vertices, 3))
+    with torch.no_grad():
+        return model(body.canonical_params())[0].cpu().numpy()
+
+
+def smooth_on_mesh(values: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
+    """``iterations`` steps of uniform Laplacian smoothing of per-vertex values (V, C) over the
+    mesh's edges (each vertex → the mean of itself and its neighbours)."""
+    if iterations <= 0:
+        return values
+    n = len(values)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    degree = np.bincount(edges[:, 0], minlength=n) + 1.0
+    out = values.astype(np.float64)
+    for _ in range(iterations):
+        total = out.copy()
+        for c in range(out.shape[1]):
+            total[:, c] += np.bincount(edges[:, 0], out[edges[:, 1], c], minlength=n)
+        out = total / degree[:, None]
+    return out.astype(values.dtype)
