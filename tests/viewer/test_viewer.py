@@ -194,15 +194,22 @@ def test_headless_chromium_shows_the_avatar(viewer, tmp_path):
                     "(apt-get install chromium; scripts/test.sh does this)")  # fmt: skip
     viewer.set(frame=0)
     png = tmp_path / "viewer.png"
-    screenshot(viewer.url, png, 800, 600, budget_ms=8000)
     import imageio.v3 as iio
 
-    img = iio.imread(png)[..., :3].astype(int)
-    h, w = img.shape[:2]
-    # The avatar (left) and its ground-truth scan (right) are drawn around the canvas centre;
-    # the control panel floats at the right edge, the background is white.
-    centre = img[int(0.3 * h) : int(0.7 * h), int(0.3 * w) : int(0.55 * w)]
-    drawn = (np.abs(centre - 255).max(-1) > 30).mean()
+    def drawn_share(budget_ms):
+        screenshot(viewer.url, png, 800, 600, budget_ms=budget_ms)
+        img = iio.imread(png)[..., :3].astype(int)
+        h, w = img.shape[:2]
+        # The avatar (left) and its ground-truth scan (right) are drawn around the canvas
+        # centre; the control panel floats at the right edge, the background is white.
+        centre = img[int(0.3 * h) : int(0.7 * h), int(0.3 * w) : int(0.55 * w)]
+        return (np.abs(centre - 255).max(-1) > 30).mean()
+
+    # one retry with a longer budget: a cold Chromium on a loaded machine (right after the
+    # parallel suite) has been seen to capture the page before the scene arrived
+    drawn = drawn_share(8000)
+    if drawn <= 0.08:
+        drawn = drawn_share(20000)
     assert drawn > 0.08, f"only {drawn:.1%} of the centre differs from the background"
     if os.environ.get("XAVATAR_SAVE_SCREENSHOT"):
         DOCS_IMAGE.parent.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,7 @@ QUICK = NeuralConfig(
         color_skip=None,
         color_grid_channels=4,
         skinning="voxel",
+        voxel_part_res=(24, 24, 24),  # hands and head: 16³ is ~1.6 cm a voxel, wider than a finger
         geometry_prior="displaced",
         prior_expressions=True,
         support_distance=0.2,
