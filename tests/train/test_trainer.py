@@ -329,3 +329,13 @@ def test_snarf_colour_samples_search_from_the_registration(tiny_subject, anny_bo
     by_size = dict(calls)
     assert by_size[c.points_per_frame] is False  # occupancy samples: all bones
     assert by_size[c.color_points] is color_starts
+
+
+def test_lr_decay_is_a_cosine_from_the_warm_up_to_the_final_factor():
+    from xavatar.train.trainer import lr_decay
+
+    assert lr_decay(0, 30, 201, 0.1) == 1.0 and lr_decay(30, 30, 201, 0.1) == 1.0
+    assert abs(lr_decay(200, 30, 201, 0.1) - 0.1) < 1e-12  # the last step
+    assert abs(lr_decay(115, 30, 201, 0.1) - 0.55) < 1e-12  # half way: the mean
+    assert lr_decay(500, 30, 201, 0.1) == pytest.approx(0.1)  # a resumed run past the end
+    assert all(lr_decay(s, 30, 201, 1.0) == 1.0 for s in (0, 100, 200))  # constant

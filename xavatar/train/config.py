@@ -37,6 +37,9 @@ class TrainConfig:
     """Gradient-norm clipping (0: off)."""
     warmup_steps: int = 0
     """Linear learning-rate warm-up (X-Avatar: none)."""
+    lr_final: float = 1.0
+    """Learning-rate factor reached at the last step along a cosine from the end of the
+    warm-up (1.0: constant, as X-Avatar)."""
     rgb_start: int = 3_000
     """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
     normal_points: int = 500

@@ -472,6 +472,7 @@ class Trainer:
             cond = torch.stack([f.cond for f in fs]).to(self.device)
             tfs = torch.stack([f.tfs for f in fs]).to(self.device)
         warm = min(1.0, (step + 1) / c.warmup_steps) if c.warmup_steps else 1.0
+        warm *= lr_decay(step, c.warmup_steps, c.steps, c.lr_final)
         for group, lr, factor in zip(self.opt.param_groups, self.base_lrs,
                                      (warm, warm * pose_decay(step, c.pose_decay_steps)),
                                      strict=False):  # fmt: skip
@@ -572,6 +573,15 @@ class Trainer:
         angles = self.poses.offset_angles().rad2deg()
         return {"mean_deg": float(angles.mean()), "max_deg": float(angles.max()),
                 "refined_params": str(self.out / REFINED_DIR)}  # fmt: skip
+
+
+def lr_decay(step: int, warmup: int, steps: int, final: float) -> float:
+    """Factor of the learning rate at ``step``: 1 until the end of the warm-up, then a cosine
+    to ``final`` at the last step (``final`` = 1: constant)."""
+    if final == 1.0 or steps <= warmup + 1:
+        return 1.0
+    t = min(1.0, max(0.0, (step - warmup) / (steps - 1 - warmup)))
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
 
 
 def pose_decay(step: int, steps: int, final: float = 0.01) -> float:
