@@ -92,8 +92,8 @@ def posed_mesh(
             xc = xc[:, index]
             if features is not None:
                 features = (features[0], features[1][:, index])
-    colors = np.full((len(v), 3), 200, np.uint8)
-    if len(v):
+    colors = np.full((len(xd), 3), 200, np.uint8)
+    if len(xd):  # the posed mesh's vertices (after any interior removal)
         if normals == "mesh":
             n = torch.from_numpy(vertex_normals(np.asarray(xd), f)).float()[None].to(dev)
         rgb = []

@@ -472,9 +472,10 @@ class Trainer:
             cond = torch.stack([f.cond for f in fs]).to(self.device)
             tfs = torch.stack([f.tfs for f in fs]).to(self.device)
         warm = min(1.0, (step + 1) / c.warmup_steps) if c.warmup_steps else 1.0
-        warm *= lr_decay(step, c.warmup_steps, c.steps, c.lr_final)
+        # the networks' rate may decay (lr_final); the pose offsets follow their own schedule
+        network = warm * lr_decay(step, c.warmup_steps, c.steps, c.lr_final)
         for group, lr, factor in zip(self.opt.param_groups, self.base_lrs,
-                                     (warm, warm * pose_decay(step, c.pose_decay_steps)),
+                                     (network, warm * pose_decay(step, c.pose_decay_steps)),
                                      strict=False):  # fmt: skip
             group["lr"] = lr * factor
         terms = self.step_module(batch, cond, tfs, step)
@@ -577,11 +578,9 @@ class Trainer:
 
 def lr_decay(step: int, warmup: int, steps: int, final: float) -> float:
     """Factor of the learning rate at ``step``: 1 until the end of the warm-up, then a cosine
-    to ``final`` at the last step (``final`` = 1: constant)."""
-    if final == 1.0 or steps <= warmup + 1:
-        return 1.0
-    t = min(1.0, max(0.0, (step - warmup) / (steps - 1 - warmup)))
-    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
+    to ``final`` at the last step (``final`` = 1: constant) — :func:`pose_decay`'s cosine,
+    started at the end of the warm-up."""
+    return pose_decay(max(step - warmup, 0), steps - 1 - warmup, final)
 
 
 def pose_decay(step: int, steps: int, final: float = 0.01) -> float:
