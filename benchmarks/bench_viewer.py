@@ -64,7 +64,7 @@ def main() -> None:
         from xavatar.viewer.browser import screenshot
 
         with tempfile.TemporaryDirectory() as tmp:
-            shot = screenshot(viewer.url, Path(tmp) / "shot.png", budget_ms=8000)
+            shot = screenshot(viewer.url, Path(tmp) / "shot.png", settle=3.0)
     except Exception as exc:  # no chromium here: leave it out
         print(f"screenshot skipped: {exc}")
     viewer.close()

@@ -196,20 +196,17 @@ def test_headless_chromium_shows_the_avatar(viewer, tmp_path):
     png = tmp_path / "viewer.png"
     import imageio.v3 as iio
 
-    def drawn_share(budget_ms):
-        screenshot(viewer.url, png, 800, 600, budget_ms=budget_ms)
-        img = iio.imread(png)[..., :3].astype(int)
+    def drawn_share(img):
         h, w = img.shape[:2]
         # The avatar (left) and its ground-truth scan (right) are drawn around the canvas
         # centre; the control panel floats at the right edge, the background is white.
-        centre = img[int(0.3 * h) : int(0.7 * h), int(0.3 * w) : int(0.55 * w)]
+        centre = img[int(0.3 * h) : int(0.7 * h), int(0.3 * w) : int(0.55 * w)].astype(int)
         return (np.abs(centre - 255).max(-1) > 30).mean()
 
-    # one retry with a longer budget: a cold Chromium on a loaded machine (right after the
-    # parallel suite) has been seen to capture the page before the scene arrived
-    drawn = drawn_share(8000)
-    if drawn <= 0.08:
-        drawn = drawn_share(20000)
+    # captured in wall-clock time until the scene is drawn: a cold Chromium with software
+    # WebGL on a loaded machine can take many seconds to get it there
+    screenshot(viewer.url, png, 800, 600, until=lambda img: drawn_share(img) > 0.08, timeout=150)
+    drawn = drawn_share(iio.imread(png)[..., :3])
     assert drawn > 0.08, f"only {drawn:.1%} of the centre differs from the background"
     if os.environ.get("XAVATAR_SAVE_SCREENSHOT"):
         DOCS_IMAGE.parent.mkdir(parents=True, exist_ok=True)
