@@ -13,7 +13,7 @@ Writes benchmarks/results/rgbd.json with the means, the ratios rgbd/scan and noi
 and the timings.
 
     python benchmarks/bench_rgbd.py [--rows scan,rgbd,rgbd_noisy] [--noise-mm 3] [--steps N]
-        [--threads T] [--keep DIR] [--note TEXT]
+        [--threads T] [--seed N] [--keep DIR] [--note TEXT]
 """
 
 import argparse
@@ -38,11 +38,11 @@ from xavatar.methods import get_method
 KEYS = ("all/cd", "hands/cd", "face/cd", "all/cd_max", "all/nc", "hands/nc", "face/nc")
 
 
-def run_row(name, subject_dir, work, settings, method_name, mode):
+def run_row(name, subject_dir, work, settings, method_name, mode, seed=0):
     method = get_method(method_name)
     config = method_config(method, settings, mode)
     t0 = time.perf_counter()
-    options = {"mode": mode} if mode != "scan" else {}
+    options = {"mode": mode, "seed": seed} if mode != "scan" else {"seed": seed}
     summary = method.fit(subject_dir, work / "runs" / name, config, **options)
     train_s = time.perf_counter() - t0
     subject = Subject.open(subject_dir)
@@ -67,6 +67,8 @@ def main() -> None:
     ap.add_argument("--noise-mm", type=float, default=3.0)
     ap.add_argument("--steps", type=int, default=None, help="default: the quick demo's")
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--seed", type=int, default=0, help="training seed (results: rgbd.json "
+                    "for 0, rgbd_seed<N>.json otherwise)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the work folder here")
     ap.add_argument("--note", default="")
     args = ap.parse_args()
@@ -93,7 +95,8 @@ def main() -> None:
         # a scan row trains with the scan demo's point count (the RGB-D presets have their own)
         row_settings = demo_settings(quick=True, rgbd=False) if mode == "scan" else settings
         row_settings = replace(row_settings, steps=settings.steps)
-        results[name] = run_row(name, subjects[which], work, row_settings, method_name, mode)
+        results[name] = run_row(name, subjects[which], work, row_settings, method_name, mode,
+                                args.seed)
         print(name, json.dumps(results[name]["means"]))  # noqa: T201
     ratios = {}
     if "scan" in results and "rgbd" in results:
@@ -105,11 +108,12 @@ def main() -> None:
             for k in ("all/cd", "hands/cd", "face/cd")
         }
     out = {
-        "note": args.note, "noise_mm": args.noise_mm, "steps": settings.steps,
+        "note": args.note, "seed": args.seed, "noise_mm": args.noise_mm, "steps": settings.steps,
         "resolution": settings.resolution, "threads": args.threads,
         "cpu": platform.processor() or platform.machine(), "rows": results, "ratios": ratios,
     }  # fmt: skip
-    path = Path(__file__).parent / "results" / "rgbd.json"
+    name = "rgbd.json" if args.seed == 0 else f"rgbd_seed{args.seed}.json"
+    path = Path(__file__).parent / "results" / name
     path.write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(ratios, indent=1))  # noqa: T201
     print(f"written to {path}")  # noqa: T201

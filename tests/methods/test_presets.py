@@ -72,6 +72,8 @@ def test_snarf_is_x_avatar_with_its_four_differences():
         expected = {"model.condition", "train.part_aware", "train.rig", "train.lambda_surface"}
         if x["train"]["registration_starts"]:
             expected.add("train.registration_starts")
+        if x["train"]["level_points"]:  # X-Avatar's level loss (ours) is not SNARF's
+            expected.add("train.level_points")
         assert diff == expected
         assert not s["train"]["registration_starts"]
         assert s["model"]["condition"] == "pose" and s["train"]["rig"] == "body_only"

@@ -52,6 +52,32 @@ def test_sampled_points_have_the_right_labels_and_box(tiny_subject, anny_body):
     assert abs(uniform_face - pool_face) < 0.03, (uniform_face, pool_face)
 
 
+def test_level_points_lie_on_the_surface_their_part_is_trained_on(tiny_subject, anny_body):
+    from xavatar.data.subject_body import open_subject_body
+    from xavatar.train.data import COLOR_SHARES
+
+    body = open_subject_body(Subject.open(tiny_subject), None, None)
+    frame = load_frames(Subject.open(tiny_subject), "train", body)[0]
+    rng = np.random.default_rng(0)
+    before = sample_frame(frame, 200, 0.01, np.random.default_rng(1), True, 10, 30)
+    *_, surface, colors, normals = sample_frame(frame, 200, 0.01, rng, True, 10, 30, n_level=300)
+    assert surface.shape == (340, 3) and colors.shape == normals.shape == (340, 3)
+    level = surface[10:310]
+    scan_v, reg_v = np.asarray(frame.scan.vertices), np.asarray(frame.registration.vertices)
+    d_scan, i_scan = cKDTree(scan_v).query(level)
+    d_reg, i_reg = cKDTree(reg_v).query(level)
+    hands = (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND)
+    on_reg_hand = (d_reg < 1e-7) & np.isin(frame.reg_labels[i_reg], hands)
+    on_scan = (d_scan < 1e-7) & ~np.isin(frame.scan_labels[i_scan], hands)
+    assert (on_reg_hand | on_scan).all()  # hands from the registration, the rest from the scan
+    c = _counts(300, shares=COLOR_SHARES)
+    assert on_reg_hand.sum() == c["left_hand"] + c["right_hand"]
+    assert np.isin(frame.scan_labels[i_scan[on_scan]], (PartLabel.FACE,)).sum() == c["face"]
+    # with no level points the draws are those of before: nothing else changes
+    again = sample_frame(frame, 200, 0.01, np.random.default_rng(1), True, 10, 30, n_level=0)
+    assert all(np.array_equal(a, b) for a, b in zip(before, again, strict=True) if a is not None)
+
+
 def test_surface_color_pool_reads_the_atlas_between_vertices():
     """Two triangles of a unit square, UVs = (x, y), an atlas whose red channel ramps with u
     and green with v: area-uniform samples get the atlas colour at their own position (not

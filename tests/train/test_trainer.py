@@ -50,6 +50,21 @@ def test_displaced_prior_starts_from_the_clothed_body(tiny_subject, tmp_path):
     assert start["displaced"] > start["body"] + 0.02, start
 
 
+def test_level_loss_pulls_the_surface_onto_the_scan(tiny_subject, tmp_path):
+    """train.level_points: L1 on the score (in metres) at scan-surface points falls as the
+    surface moves onto them; off (0 points) the term is not computed at all."""
+    out = tmp_path / "level"
+    XAVATAR.fit(tiny_subject, out, small_config(train__steps=30, train__val_every=100,
+                                                train__level_points=60, train__warmup_steps=3,
+                                                model__geometry_prior="body"))  # fmt: skip
+    level = [float(r["level"]) for r in _rows(out / "log.csv")]
+    assert all(np.isfinite(level)) and np.mean(level[-6:]) < 0.7 * np.mean(level[:6]), level
+    off = tmp_path / "off"
+    XAVATAR.fit(tiny_subject, off, small_config(train__steps=1, train__val_every=100,
+                                                train__level_points=0))  # fmt: skip
+    assert _rows(off / "log.csv")[-1]["level"] == "nan"
+
+
 def test_resume_continues_exactly(tiny_subject, tmp_path):
     """2×N steps with a resume in the middle log the same losses as 2N uninterrupted steps
     (model, optimiser, torch and numpy RNG states are all in the checkpoint)."""

@@ -25,8 +25,11 @@ def snarf_config(base: NeuralConfig) -> NeuralConfig:
     # part knowledge, and more); the quick preset's colour samples, which train only the
     # texture field (our addition: SNARF has none), keep their registration starts
     # (TrainConfig.color_registration_starts)
+    # and no level loss (our addition to X-Avatar's training, TrainConfig.level_points):
+    # measured on the quick demo it made SNARF worse (All CD 9.63 → 10.18 mm) and slower
+    # (1.7 → 2.3 s/it), and the baseline keeps what serves it best
     cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0,
-                        registration_starts=False)  # fmt: skip
+                        registration_starts=False, level_points=0)  # fmt: skip
     return cfg
 
 

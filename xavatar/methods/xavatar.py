@@ -5,7 +5,8 @@ Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the s
 for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a
 geometry prior — the SDF of the body plus the clothing offsets fitted to the train scans —
 that follows the body model's expressions, a texture feature grid, fewer points and steps,
-correspondence searches that start from the registration).  Each has an
+correspondence searches that start from the registration, a level loss that puts the surface
+through scan points).  Each has an
 RGB-D twin (:func:`rgbd_config`, seed §2.6).
 """
 
@@ -57,6 +58,7 @@ QUICK = NeuralConfig(
         pose_decay_steps=400,
         registration_starts=True,
         color_registration_starts=True,
+        level_points=300,
     ),
 )
 
@@ -80,7 +82,7 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
-        color_registration_starts=False,
+        color_registration_starts=False, level_points=0,  # its L1 on the SDF is the same idea
         lambda_tv=0.0, color_points=color_points or base.train.color_points,
         rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip

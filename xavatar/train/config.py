@@ -57,6 +57,14 @@ class TrainConfig:
     """Weight of the occupancy BCE loss."""
     lambda_normal: float = 1.0
     """Weight of the face normal loss."""
+    level_points: int = 0
+    """Scan mode: surface points per frame of the level loss, part-aware in the colour shares
+    (hands on the registration, as their occupancy samples), 0: off (X-Avatar has no such
+    term). The loss is L1 on the score there, in metres (|score| / SDF_SCALE: the prior's SDF
+    up to the network's residual): the surface passes through them, as RGB-D mode's L1 on
+    the SDF says; occupancy alone puts it where the near-surface labels balance."""
+    lambda_level: float = 30.0
+    """Weight of the level loss (see ``level_points``)."""
     lambda_rgb: float = 1.0
     """Weight of the RGB L1 loss (from rgb_start)."""
     lambda_bone: float = 1.0

@@ -143,7 +143,8 @@ def load_frames(subject: Subject, split: str, body: BodyModel, every: int = 1) -
 class PointBatch:
     """Samples of B frames: points (B, N, 3) deformed space, occupancy (B, N) in {0, 1},
     labels (N,) part labels or None; surface points (B, S, 3) with colours, normals, and the
-    first ``normal_count`` of them on the face; anchors (B, N) and surface_anchors (B, S): each
+    first ``normal_count`` of them on the face, the next ``level_count`` on the surface of every
+    part (the level loss); anchors (B, N) and surface_anchors (B, S): each
     point's nearest registration vertex (the start of its correspondence search with
     ``TrainConfig.registration_starts``)."""
 
@@ -156,6 +157,7 @@ class PointBatch:
     normal_count: int
     anchors: Tensor | None = None
     surface_anchors: Tensor | None = None
+    level_count: int = 0
 
 
 def _counts(total: int, uniform_fraction: float | None = None,
@@ -177,12 +179,14 @@ def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, part_aware: bool,
                  n_normal: int, n_color: int, uniform_fraction: float | None = None,
                  uniform_pad: float = 0.1, hands_from_scan: bool = False,
-                 color_by_part: bool = True):  # fmt: skip
+                 color_by_part: bool = True, n_level: int = 0):  # fmt: skip
     """Points, occupancy and labels for one frame (numpy).  Uniform points fill the scan's
     bounding box padded by ``uniform_pad`` (m).  Hand samples (part-aware only) lie around the
     registration's hand vertices with the registration's occupancy, as in X-Avatar, or with
     ``hands_from_scan`` around the scan's hand vertices with the scan's occupancy (when the
-    registration is not trusted: pose optimisation)."""
+    registration is not trusted: pose optimisation).  ``n_level`` surface points (after the
+    ``n_normal`` face points) lie on the surface the occupancy samples of their part come from:
+    scan vertices, the registration's for hands (part-aware, in the colour shares)."""
     sv, sl = np.asarray(frame.scan.vertices), frame.scan_labels
     c = _counts(n, uniform_fraction)
     lo, hi = frame_bbox(frame, uniform_pad)
@@ -243,19 +247,42 @@ def sample_frame(frame: Frame, n: int, sigma: float, rng: np.random.Generator, p
     else:
         pick = rng.integers(0, len(sv), n_color)
         color_pts, colors = sv[pick], frame.scan_colors[pick]
-    surface = np.concatenate([sv[normal_idx], color_pts])
-    surface_colors = np.concatenate([frame.scan_colors[normal_idx], colors])
-    # the colour samples' normals are never read (only the face points have a normal loss)
-    normals = np.concatenate([normals, np.zeros((n_color, 3))])
+    level = _level_points(frame, n_level, rng, part_aware, hands_from_scan)
+    surface = np.concatenate([sv[normal_idx], level, color_pts])
+    surface_colors = np.concatenate([frame.scan_colors[normal_idx], np.zeros_like(level),
+                                     colors])  # fmt: skip
+    # only the face points have a normal loss: the others' normals are never read
+    normals = np.concatenate([normals, np.zeros((n_level + n_color, 3))])
     return points, occupancy, labels, surface, surface_colors, normals
+
+
+def _level_points(frame: Frame, n: int, rng: np.random.Generator, part_aware: bool,
+                  hands_from_scan: bool) -> np.ndarray:  # fmt: skip
+    """(n, 3) points on the frame's surface for the level loss (see :func:`sample_frame`)."""
+    sv, sl = np.asarray(frame.scan.vertices), frame.scan_labels
+    if n == 0:
+        return np.zeros((0, 3))
+    if not part_aware or n < len(COLOR_SHARES):  # too few for one point per part
+        return sv[rng.integers(0, len(sv), n)]
+    rv = np.asarray(frame.registration.vertices)
+    counts = _counts(n, shares=COLOR_SHARES)
+    counts["body"] += n - sum(counts.values())  # rounding: the largest share absorbs it
+    pts = []
+    for key, k in counts.items():
+        lab = COLOR_PARTS[key]
+        hand = lab in (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND) and not hands_from_scan
+        source, labels = (rv, frame.reg_labels) if hand else (sv, sl)
+        idx = np.flatnonzero(labels == int(lab))
+        pts.append(source[rng.choice(idx if len(idx) else np.arange(len(source)), k)])
+    return np.concatenate(pts)
 
 
 def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: bool, n_normal: int,
                  n_color: int, uniform_fraction: float | None = None, uniform_pad: float = 0.1,
-                 hands_from_scan: bool = False,
-                 color_by_part: bool = True) -> PointBatch:  # fmt: skip
+                 hands_from_scan: bool = False, color_by_part: bool = True,
+                 n_level: int = 0) -> PointBatch:  # fmt: skip
     parts = [sample_frame(f, n, sigma, rng, part_aware, n_normal, n_color, uniform_fraction,
-                          uniform_pad, hands_from_scan, color_by_part)
+                          uniform_pad, hands_from_scan, color_by_part, n_level)
              for f in frames]  # fmt: skip
     labels = parts[0][2]
     t = lambda k: torch.from_numpy(np.stack([p[k] for p in parts]).astype(np.float32))  # noqa: E731
@@ -264,7 +291,7 @@ def sample_batch(frames: list[Frame], n: int, sigma: float, rng, part_aware: boo
         anchors = _anchors([f.reg_tree for f in frames], [p[0] for p in parts])
         surface_anchors = _anchors([f.reg_tree for f in frames], [p[3] for p in parts])
     return PointBatch(t(0), t(1), None if labels is None else torch.from_numpy(labels), t(3), t(4),
-                      t(5), n_normal, anchors, surface_anchors)  # fmt: skip
+                      t(5), n_normal, anchors, surface_anchors, n_level)  # fmt: skip
 
 
 def _anchors(trees: list[cKDTree], points: list[np.ndarray]) -> Tensor:

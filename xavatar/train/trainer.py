@@ -71,8 +71,8 @@ from xavatar.validate import check_device
 
 log = logging.getLogger(__name__)
 #: Loss terms, each weighted by TrainConfig.lambda_<term>; log.csv has a column per term.
-LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "rgb", "tv", "pose_prior", "sdf",
-              "eikonal", "free")  # fmt: skip
+LOSS_TERMS = ("occ", "bone", "joint", "surface", "normal", "level", "rgb", "tv", "pose_prior",
+              "sdf", "eikonal", "free")  # fmt: skip
 #: What val.csv measures per mode (column name).
 VAL_METRIC = {"scan": "occupancy_accuracy", "rgbd": "surface_error_mm"}
 
@@ -177,14 +177,22 @@ class TrainStep(nn.Module):
         if c.lambda_bone:
             terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
-        if c.lambda_normal > 0 or use_rgb:
-            # surface points: the face points of the normal loss first (their correspondences
-            # differentiable: normals train geometry and skinning), then the colour samples
-            # (searched without gradients: colours train the texture field alone)
+        k, m = batch.normal_count, batch.normal_count + batch.level_count
+        if c.lambda_normal > 0 or m > k or use_rgb:
+            # surface points: the face points of the normal loss and the level loss's points
+            # first (their correspondences differentiable: they train geometry and skinning),
+            # then the colour samples (searched without gradients: colours train the texture
+            # field alone)
             starts = self._starts(batch.surface, batch.surface_anchors, tfs)
-            k = batch.normal_count
             part = lambda s: None if starts is None else starts[:, s]  # noqa: E731
-            if c.lambda_normal > 0 and k:
+            if c.lambda_normal == 0:
+                k = 0  # no normal loss: its face points are left out of the search
+            if m > k:
+                surf = a.query(batch.surface[:, k:m], cond, tfs, None, differentiable=True,
+                               starts=part(slice(k, m)))  # fmt: skip
+                terms["level"] = L.sdf_surface_loss(sdf_from_score(surf["logits"]),
+                                                    surf["converged"])  # fmt: skip
+            if k:
                 surf = a.query(batch.surface[:, :k], cond, tfs, None, differentiable=True,
                                starts=part(slice(None, k)))  # fmt: skip
                 ok = surf["converged"]
@@ -193,15 +201,16 @@ class TrainStep(nn.Module):
                                                      create_graph=True)  # fmt: skip
                     diff = (normals - batch.surface_normals[:, :k]).pow(2).sum(-1)
                     terms["normal"] = diff[ok].mean()
-            if use_rgb and batch.surface.shape[1] > k:
-                color_starts = part(slice(k, None))
+            m = batch.normal_count + batch.level_count
+            if use_rgb and batch.surface.shape[1] > m:
+                color_starts = part(slice(m, None))
                 if color_starts is None and c.color_registration_starts:
                     color_starts = self._starts(batch.surface, batch.surface_anchors, tfs, True)
-                    color_starts = None if color_starts is None else color_starts[:, k:]
+                    color_starts = None if color_starts is None else color_starts[:, m:]
                 with torch.no_grad():
-                    surf = a.query(batch.surface[:, k:], cond, tfs, None, starts=color_starts)
+                    surf = a.query(batch.surface[:, m:], cond, tfs, None, starts=color_starts)
                 rgb = self._colors(surf["xc"], cond, tfs)
-                terms["rgb"] = L.color_loss(rgb, batch.surface_colors[:, k:], surf["converged"])
+                terms["rgb"] = L.color_loss(rgb, batch.surface_colors[:, m:], surf["converged"])
         return terms
 
 
@@ -463,7 +472,8 @@ class Trainer:
             batch = sample_batch(fs, c.points_per_frame, c.sigma, self.rng, c.part_aware,
                                  c.normal_points, c.color_points, c.uniform_fraction,
                                  c.uniform_pad, hands_from_scan=self.poses is not None,
-                                 color_by_part=c.color_sampling == "parts")  # fmt: skip
+                                 color_by_part=c.color_sampling == "parts",
+                                 n_level=c.level_points)  # fmt: skip
         batch = _to(batch, self.device)
         if self.poses is not None:  # the frames' refined poses, differentiable
             cond, tfs = self.poses.inputs(self.body, torch.as_tensor(pick))
