@@ -177,31 +177,28 @@ class TrainStep(nn.Module):
         if c.lambda_bone:
             terms["bone"] = L.bone_occupancy_loss(a, self.priors, cond)
         use_rgb = c.lambda_rgb > 0 and step >= c.rgb_start
-        k, m = batch.normal_count, batch.normal_count + batch.level_count
-        if c.lambda_normal > 0 or m > k or use_rgb:
-            # surface points: the face points of the normal loss and the level loss's points
-            # first (their correspondences differentiable: they train geometry and skinning),
-            # then the colour samples (searched without gradients: colours train the texture
-            # field alone)
+        # surface points: the face points of the normal loss, then the level loss's points
+        # (one search, differentiable: they train geometry and skinning), then the colour
+        # samples (searched without gradients: colours train the texture field alone)
+        n_normal = batch.normal_count if c.lambda_normal > 0 else 0
+        first = batch.normal_count - n_normal  # face points are searched for the normal loss only
+        m = batch.normal_count + batch.level_count
+        if m > first or use_rgb:
             starts = self._starts(batch.surface, batch.surface_anchors, tfs)
             part = lambda s: None if starts is None else starts[:, s]  # noqa: E731
-            if c.lambda_normal == 0:
-                k = 0  # no normal loss: its face points are left out of the search
-            if m > k:
-                surf = a.query(batch.surface[:, k:m], cond, tfs, None, differentiable=True,
-                               starts=part(slice(k, m)))  # fmt: skip
-                terms["level"] = L.sdf_surface_loss(sdf_from_score(surf["logits"]),
-                                                    surf["converged"])  # fmt: skip
-            if k:
-                surf = a.query(batch.surface[:, :k], cond, tfs, None, differentiable=True,
-                               starts=part(slice(None, k)))  # fmt: skip
+            if m > first:
+                surf = a.query(batch.surface[:, first:m], cond, tfs, None, differentiable=True,
+                               starts=part(slice(first, m)))  # fmt: skip
                 ok = surf["converged"]
-                if ok.any():
-                    normals, _ = a.normals_and_color(surf["xc"], cond, tfs, color=False,
-                                                     create_graph=True)  # fmt: skip
-                    diff = (normals - batch.surface_normals[:, :k]).pow(2).sum(-1)
-                    terms["normal"] = diff[ok].mean()
-            m = batch.normal_count + batch.level_count
+                if batch.level_count:
+                    terms["level"] = L.sdf_surface_loss(
+                        sdf_from_score(surf["logits"][:, n_normal:]), ok[:, n_normal:]
+                    )
+                if n_normal and ok[:, :n_normal].any():
+                    normals, _ = a.normals_and_color(surf["xc"][:, :n_normal], cond, tfs,
+                                                     color=False, create_graph=True)  # fmt: skip
+                    diff = (normals - batch.surface_normals[:, :n_normal]).pow(2).sum(-1)
+                    terms["normal"] = diff[ok[:, :n_normal]].mean()
             if use_rgb and batch.surface.shape[1] > m:
                 color_starts = part(slice(m, None))
                 if color_starts is None and c.color_registration_starts:
