@@ -9,6 +9,7 @@ virtual time, and every wait is bounded.
 """
 
 import base64
+import fcntl
 import json
 import os
 import select
@@ -41,8 +42,8 @@ class DevToolsPipe:
         self._from_child, from_child_w = os.pipe()
         # Chromium expects its command pipe on fd 3 and its reply pipe on fd 4. Move both
         # ends above 4 first so the dup2 calls in the child cannot clobber one another.
-        high_r = fcntl_dup(to_child_r)
-        high_w = fcntl_dup(from_child_w)
+        high_r = fcntl.fcntl(to_child_r, fcntl.F_DUPFD, 5)
+        high_w = fcntl.fcntl(from_child_w, fcntl.F_DUPFD, 5)
         os.close(to_child_r)
         os.close(from_child_w)
 
@@ -105,13 +106,6 @@ class DevToolsPipe:
             self.process.wait()
         os.close(self._to_child)
         os.close(self._from_child)
-
-
-def fcntl_dup(fd: int, lowest: int = 5) -> int:
-    """A duplicate of ``fd`` numbered ≥ ``lowest`` (``F_DUPFD``)."""
-    import fcntl
-
-    return fcntl.fcntl(fd, fcntl.F_DUPFD, lowest)
 
 
 def screenshot(
