@@ -1,7 +1,9 @@
 """Animation cost per frame: fast mode (marching cubes in canonical space, forward skinning)
-vs exact mode (the faithful reference: extraction on a posed grid with root finding for every
-query), on a quick-preset run (one of every --every motion frames).
-Writes benchmarks/results/animate.json.
+and track mode (extracted once, then moved onto each frame's iso-surface) vs fast, and exact
+mode (the faithful reference: extraction on a posed grid with root finding for every query),
+on a quick-preset run.  The motion is interpolated to --upsample × its frames (a take at a
+capture-like frame rate); each mode reports its mean s/frame, its first frame and the median
+of the later ones (track mode extracts on the first).  Writes benchmarks/results/animate.json.
 
     python benchmarks/bench_animate.py [--run RUN --motion TAKE] [--no-exact]
 
@@ -13,6 +15,9 @@ import json
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
+import torch
 
 from xavatar.animate.animator import animate
 
@@ -33,9 +38,6 @@ def _tiny_run(root: Path) -> tuple[Path, Path]:
 def color_paths(run: Path, motion: Path) -> dict:
     """One frame's mesh + colours with the texture field's normal taken from the posed mesh
     (default) vs from the field (−J⁻ᵀ∇f, the reference), and how far the colours differ."""
-    import numpy as np
-    import torch
-
     from xavatar.animate.animator import load_motion
     from xavatar.methods import load_run
     from xavatar.model.extract import posed_mesh
@@ -63,17 +65,20 @@ def color_paths(run: Path, motion: Path) -> dict:
     return out
 
 
-def surface_distances(reference: Path, tracked: Path) -> dict:
-    """Per frame: symmetric mean and max vertex-to-surface distance (mm) between the meshes
-    of two animate outputs, and their component counts."""
+def surface_distances(reference: Path, tracked: Path, every: int = 1) -> dict:
+    """Every ``every``-th frame: symmetric mean and max vertex-to-surface distance (mm)
+    between the meshes of two animate outputs, and their component counts."""
     import trimesh
 
-    out = {"mean": [], "max": [], "components": []}
-    for a_path in sorted(reference.glob("*_def.ply")):
+    out = {"frames": [], "mean": [], "max": [], "components": []}
+    for k, a_path in enumerate(sorted(reference.glob("*_def.ply"))):
+        if k % every:
+            continue
         a = trimesh.load(a_path, process=False)
         b = trimesh.load(tracked / a_path.name, process=False)
         d1 = trimesh.proximity.closest_point(b, a.vertices[::2])[1]
         d2 = trimesh.proximity.closest_point(a, b.vertices[::2])[1]
+        out["frames"].append(k)
         out["mean"].append(float(500 * (d1.mean() + d2.mean())))
         out["max"].append(float(1000 * max(d1.max(), d2.max())))
         out["components"].append([len(a.split(only_watertight=False)),
@@ -81,11 +86,29 @@ def surface_distances(reference: Path, tracked: Path) -> dict:
     return out
 
 
+def upsampled_motion(run: Path, motion: Path, factor: int, path: Path) -> Path:
+    """The motion's frames as an npz at 30 / ``factor`` fps, which animate reads at 30 fps:
+    ``factor`` × as many frames, in-betweens interpolated (slerp) by the motion importer —
+    a take at a capture-like frame rate, where tracking pays off."""
+    from xavatar.animate.animator import load_motion
+    from xavatar.methods import load_run
+    from xavatar.motion.export import write_body_npz
+
+    model, _ = load_run(run)
+    _, params = load_motion(motion, model.body)
+    write_body_npz(path, model.body, params, fps=30 / factor)
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", type=Path)
     ap.add_argument("--motion", type=Path)
-    ap.add_argument("--every", type=int, default=2, help="animate every n-th motion frame")
+    ap.add_argument("--upsample", type=int, default=5,
+                    help="interpolate the motion to this many times its frames (1: as it is)")
+    ap.add_argument("--every", type=int, default=1, help="animate every n-th motion frame")
+    ap.add_argument("--compare-every", type=int, default=3,
+                    help="compare track and fast meshes on every n-th animated frame")
     ap.add_argument("--no-exact", action="store_true",
                     help="skip the exact-mode reference at 64³ and the colour paths (minutes)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "animate.json")
@@ -93,14 +116,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run, motion = (args.run, args.motion) if args.run else _tiny_run(tmp)
-        report = {"run": str(run)}
+        if args.upsample > 1:
+            motion = upsampled_motion(run, motion, args.upsample, tmp / "motion.npz")
+        report = {"run": str(run), "upsample": args.upsample, "every": args.every,
+                  "torch_threads": torch.get_num_threads()}  # fmt: skip
 
-        def timed(mode: str, res: int) -> float:
+        def timed(mode: str, res: int, every: int = args.every) -> float:
             start = time.perf_counter()
             s = animate(run, motion, tmp / f"{mode}{res}", resolution=res, mode=mode,
-                        every=args.every, force=True)  # fmt: skip
-            per = s["seconds_per_frame"]
-            print(f"{mode:5s} {res:3d}³: {per:6.2f} s/frame ({time.perf_counter() - start:.0f} s)")
+                        every=every, force=True)  # fmt: skip
+            per, frames = s["seconds_per_frame"], s["frame_seconds"]
+            later = float(np.median(frames[1:])) if len(frames) > 1 else float("nan")
+            report[f"{mode}_{res}_frames"] = len(frames)
+            report[f"{mode}_{res}_first_frame_s"] = frames[0]
+            report[f"{mode}_{res}_later_frames_median_s"] = later
+            print(f"{mode:5s} {res:3d}³: {per:6.2f} s/frame over {len(frames)} frames (first "
+                  f"{frames[0]:.2f} s, later median {later:.2f} s; "
+                  f"{time.perf_counter() - start:.0f} s)")  # fmt: skip
             return per
 
         for res in (128, 256):
@@ -109,8 +141,9 @@ def main() -> None:
             report[f"ratio_fast_vs_track_{res}"] = (
                 report[f"fast_{res}_s_per_frame"] / report[f"track_{res}_s_per_frame"]
             )
-            report[f"track_vs_fast_{res}_mm"] = surface_distances(tmp / f"fast{res}",
-                                                                  tmp / f"track{res}")  # fmt: skip
+            report[f"track_vs_fast_{res}_mm"] = surface_distances(
+                tmp / f"fast{res}", tmp / f"track{res}", args.compare_every
+            )
             d, ratio = report[f"track_vs_fast_{res}_mm"], report[f"ratio_fast_vs_track_{res}"]
             print(f"track vs fast (reference) at {res}³: {ratio:.1f}x"
                   f" faster, mean distance {max(d['mean']):.3f} mm, max {max(d['max']):.1f} mm,"
@@ -120,9 +153,10 @@ def main() -> None:
             args.out.write_text(json.dumps(report, indent=1))
             return
         # the exact path (root finding for every grid query) is the faithful reference; it is
-        # measured at 64³ because at 128³ it takes minutes per frame on a CPU
-        report["fast_64_s_per_frame"] = timed("fast", 64)
-        report["exact_64_s_per_frame"] = timed("exact", 64)
+        # measured at 64³ on two frames because at 128³ it takes minutes per frame on a CPU
+        sparse = max(1, report["track_128_frames"] * args.every // 2)
+        report["fast_64_s_per_frame"] = timed("fast", 64, sparse)
+        report["exact_64_s_per_frame"] = timed("exact", 64, sparse)
         report["ratio_exact_vs_fast_64"] = (
             report["exact_64_s_per_frame"] / report["fast_64_s_per_frame"]
         )

@@ -2,9 +2,23 @@
 lies inside another part of a mesh (the union a forward-skinned surface stands for)."""
 
 import numpy as np
+import pytest
+import torch
 import trimesh
 
-from xavatar.model.meshing import WindingNumber, remove_interior, winding_numbers
+from xavatar.model.meshing import (
+    WindingNumber,
+    embree_winding_numbers,
+    extract_mesh,
+    remove_interior,
+    winding_numbers,
+)
+
+#: the two winding-number implementations: the numpy reference and the Embree ray caster
+BACKENDS = {
+    "grid": lambda v, f, p: WindingNumber(v, f)(p),
+    "embree": embree_winding_numbers,
+}
 
 CENTRE_B = np.array([0.12, 0.03, 0.01])
 
@@ -20,7 +34,8 @@ def _two_spheres():
     return v, f
 
 
-def test_winding_numbers_count_overlapping_sheets():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_winding_numbers_count_overlapping_sheets(backend):
     v, f = _two_spheres()
     points = np.array([
         [0.0, 0.0, 0.0],  # inside a only
@@ -31,22 +46,41 @@ def test_winding_numbers_count_overlapping_sheets():
         [0.0, 0.0, -0.3],  # below: the ray crosses both spheres, in and out
         [-3.0, -3.0, -3.0],  # outside the triangles' xy grid
     ])  # fmt: skip
-    assert winding_numbers(v, f, points).tolist() == [1, 1, 2, 0, 0, 0, 0]
+    assert BACKENDS[backend](v, f, points).tolist() == [1, 1, 2, 0, 0, 0, 0]
     # a parity test calls the overlap outside: the case the winding number exists for
     parity = trimesh.Trimesh(v, f, process=False).ray.contains_points(points[:3])
     assert parity.tolist() == [True, True, False]
 
 
-def test_winding_numbers_match_the_analytic_inside_of_a_sphere():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_winding_numbers_match_the_analytic_inside_of_a_sphere(backend):
     sphere = trimesh.creation.icosphere(5, 0.3)
     sphere.apply_translation([0.05, 0.2, -0.1])
     rng = np.random.default_rng(1)
     pts = rng.uniform(-0.4, 0.4, (50_000, 3)) + [0.05, 0.2, -0.1]
     radius = np.linalg.norm(pts - [0.05, 0.2, -0.1], axis=1)
     clear = np.abs(radius - 0.3) > 0.002  # away from the faceted shell
-    w = WindingNumber(sphere.vertices, sphere.faces)(pts)
+    w = BACKENDS[backend](sphere.vertices, sphere.faces, pts)
     assert set(np.unique(w)) <= {0, 1}
     assert np.array_equal(w[clear] == 1, radius[clear] < 0.3)
+
+
+def test_winding_number_backends_agree_on_a_knot_of_sheets():
+    """Five overlapping spheres of a coarse tessellation (winding numbers 0–5), queried at
+    their own vertices pushed 1 mm out (what remove_interior asks) and at random points: the
+    ray caster and the reference count the same crossings."""
+    rng = np.random.default_rng(3)
+    parts = [trimesh.creation.icosphere(3, r) for r in rng.uniform(0.05, 0.12, 5)]
+    for m in parts:
+        m.apply_translation(rng.uniform(-0.06, 0.06, 3))
+    mesh = trimesh.util.concatenate(parts)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    probe = np.concatenate([v + 0.001 * np.asarray(mesh.vertex_normals),
+                            rng.uniform(-0.2, 0.2, (20_000, 3))])  # fmt: skip
+    reference = BACKENDS["grid"](v, f, probe)
+    assert reference.max() >= 4  # the knot is several sheets deep
+    assert np.array_equal(embree_winding_numbers(v, f, probe), reference)
+    assert np.array_equal(winding_numbers(v, f, probe), reference)
 
 
 def test_remove_interior_keeps_the_union_surface():
@@ -121,3 +155,32 @@ def test_posed_mesh_drops_the_skinned_surface_inside_other_parts(anny_body):
 
     gap = cKDTree(v[~after]).query(v[after])[0]
     assert gap.max() <= edge, (gap.max(), edge)
+
+
+def _body_finger_ring(x: torch.Tensor) -> torch.Tensor:
+    """Signed distance (m, inside-positive) of a sphere (r 0.3 m) with a finger (a capsule of
+    r 1 cm) and a tilted ring (tube r 1.5 cm) around it: thin parts a coarse grid straddles."""
+    body = 0.3 - x.norm(dim=-1)
+    t = ((x[:, 0] - 0.28) / 0.17).clamp(0, 1)
+    zero = torch.zeros_like(t)
+    finger = 0.01 - (x - torch.stack([0.28 + 0.17 * t, zero, zero], -1)).norm(dim=-1)
+    q = torch.stack([x[:, 0], 0.8 * x[:, 1] + 0.6 * x[:, 2], -0.6 * x[:, 1] + 0.8 * x[:, 2]], -1)
+    ring = 0.015 - torch.stack([q[:, :2].norm(dim=-1) - 0.38, q[:, 2]], -1).norm(dim=-1)
+    return torch.maximum(torch.maximum(body, finger), ring)
+
+
+@pytest.mark.parametrize("scale", [30.0, 300.0, 3000.0])
+def test_multiresolution_extraction_equals_the_dense_grid(scale):
+    """Logits of a gentle, the prior's (300 / m) and a steep slope: the multi-resolution
+    mesh is the one marching cubes gives on the fully evaluated grid, from a fraction of the
+    evaluations."""
+
+    def field(x):
+        return scale * _body_finger_ring(x.double()).float()
+
+    lo, hi = np.full(3, -0.5), np.full(3, 0.5)
+    v_dense, f_dense, n_dense = extract_mesh(field, lo, hi, 128, band=float("inf"))
+    v, f, n = extract_mesh(field, lo, hi, 128)
+    assert len(f) == len(f_dense) and len(f) > 50_000
+    assert np.abs(np.sort(v, 0) - np.sort(v_dense, 0)).max() < 1e-6
+    assert n < 0.25 * n_dense, (n, n_dense)

@@ -132,8 +132,9 @@ def animate(
     device: str = "cpu",
     force: bool = False,
 ) -> dict:
-    """Animate a run of any registered method; returns {"frames", "seconds_per_frame",
-    "names", "method", ...}.  ``resolution`` and ``mode`` apply to implicit surfaces only.
+    """Animate a run of any registered method; returns {"frames", "seconds_per_frame" (the
+    mean), "frame_seconds" (each frame's mesh + colours + PLY), "names", "method", ...}.
+    ``resolution`` and ``mode`` apply to implicit surfaces only.
 
     Writes OUT/NNNN_def.ply per frame, with ``render`` OUT/NNNN.png and with ``video``
     OUT/animation.mp4; none of them replaces an existing file without ``force``."""
@@ -169,5 +170,6 @@ def animate(
     if video and frames_png:
         write_video(out / VIDEO_FILE, frames_png)
     return {"frames": len(picks), "seconds_per_frame": float(np.mean(times)) if times else 0.0,
+            "frame_seconds": [float(t) for t in times],
             "names": [names[i] for i in picks], "mode": mode, "resolution": resolution,
             "method": record.method, "record": record}  # fmt: skip

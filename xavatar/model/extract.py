@@ -130,41 +130,45 @@ class SurfaceTracker:
 
     Frame to frame only the condition (θ_b, ψ) changes, and with it the canonical iso-surface
     moves by millimetres to centimetres (folds, expressions).  Instead of marching cubes per
-    frame, each vertex takes up to ``steps`` Newton steps x ← x − f(x) ∇f / |∇f|² on the frame's
-    occupancy logit (along the normal, so the triangulation stays valid).  Where that fails —
-    a vertex still farther than ``tolerance`` (m, estimated |f| / |∇f|) from the iso-surface
+    frame, each vertex moves along its normal (the canonical mesh's outward vertex normal, so
+    the triangulation stays valid) onto the frame's iso-surface f = 0 of the occupancy logit,
+    by up to ``steps`` secant steps t ← t + f / s, where s = −∂f/∂n is the logit's slope along
+    the normal, measured from the last two evaluations of that vertex (its previous frame's
+    slope for the first step).  Every step is one forward pass, no gradient.  Where that fails
+    — a vertex still farther than ``tolerance`` (m, estimated |f| / s) from the iso-surface
     after its steps, e.g. where the topology changes — the whole surface is re-extracted at
     full resolution (``extractions`` counts those).  Compared with per-frame extraction in
     tests/model/test_extract.py and benchmarks/bench_animate.py.
 
-    Each frame starts with one forward pass over all vertices (no gradient); only vertices
-    whose estimated distance — |f| over ``slack`` × the gradient norm last measured there — is
-    above ``settled`` (m) take gradient steps, and that pass's hidden features serve the
-    texture field (``features``: (embedding, features) of the returned vertices, or None right
-    after an extraction).
+    Each frame starts with one forward pass over all vertices; only vertices whose estimated
+    distance — |f| over ``slack`` × their last slope — is at least ``settled`` (m) take steps
+    (right after an extraction every vertex takes one, from a slope probed ``probe`` m inside).
+    The passes' hidden features serve the texture field (``features``: (embedding, features)
+    at exactly the returned vertices, or None right after an extraction).
     """
 
     def __init__(self, avatar: XAvatar, resolution: int, steps: int = 3,
                  tolerance: float = 1e-3, max_step: float = 0.01,
                  max_failures: float = 0.005, slack: float = 0.8,
-                 settled: float = 5e-4) -> None:  # fmt: skip
+                 settled: float = 5e-4, probe: float = 1e-3) -> None:  # fmt: skip
         self.avatar, self.resolution, self.steps = avatar, resolution, steps
         self.tolerance, self.max_step, self.max_failures = tolerance, max_step, max_failures
-        self.slack, self.settled = slack, settled
+        self.slack, self.settled, self.probe = slack, settled, probe
         self.vertices: Tensor | None = None  # (1, V, 3) canonical
         self.faces: np.ndarray | None = None
-        self.grad_norm: Tensor | None = None  # (1, V) |∇f| last measured at each vertex
+        self.slope: Tensor | None = None  # (1, V) −∂f/∂n last measured at each vertex
         self.features: tuple[Tensor, Tensor] | None = None
         self.extractions = 0
-        self.stepped = 0  # vertices that took gradient steps in the last tracked frame
+        self.stepped = 0  # vertices that took steps in the last tracked frame
+        self.newton = 0  # of those, vertices that took gradient steps
 
     def surface(self, cond: Tensor) -> tuple[Tensor, np.ndarray]:
         """Canonical vertices (1, V, 3) and faces (F, 3) of the iso-surface for cond (1, C)."""
         if self.vertices is not None:
-            moved, distance, grad_norm, features = self._newton(self.vertices, cond)
+            moved, distance, slope, features = self._secant(self.vertices, cond)
             failed = ~torch.isfinite(distance) | (distance > self.tolerance)
             if float(failed.float().mean()) <= self.max_failures:
-                self.vertices, self.grad_norm, self.features = moved, grad_norm, features
+                self.vertices, self.slope, self.features = moved, slope, features
                 return moved, self.faces
         self._extract(cond)
         return self.vertices, self.faces
@@ -172,8 +176,58 @@ class SurfaceTracker:
     def _extract(self, cond: Tensor) -> None:
         v, f = canonical_surface(self.avatar, cond, self.resolution)
         self.vertices, self.faces = torch.from_numpy(v)[None].to(self.avatar.bbox_min.device), f
-        self.grad_norm, self.features = None, None
+        self.slope, self.features = None, None
         self.extractions += 1
+
+    @torch.no_grad()
+    def _secant(self, x: Tensor, cond: Tensor):
+        """Secant steps along the normals towards f = 0 where needed, gradient (Newton) steps
+        where the secant does not work; returns the points (1, V, 3), an estimate of their
+        distance |f| / s (m) to the iso-surface (1, V), the slopes s (1, V) and the texture
+        features at the returned points."""
+        dev = x.device
+        normal = torch.from_numpy(vertex_normals(x[0].cpu().numpy(), self.faces)).to(dev)
+        x = x[0].clone()
+        score, embedded, feature = self.avatar.occupancy_and_features(x[None], cond)
+        score, feature = score[0], feature[0].clone()
+        if self.slope is None:  # just extracted: probe every vertex's slope once
+            inner = self.avatar.canonical_occupancy((x - self.probe * normal)[None], cond)[0]
+            slope = (inner - score) / self.probe
+            active = torch.arange(len(x), device=dev)
+        else:
+            slope = self.slope[0].clone()
+            distance = score.abs() / (self.slack * slope).clamp_min(1e-6)
+            active = (distance >= self.settled).nonzero().squeeze(-1)
+        distance = score.abs() / slope.clamp_min(1e-6)
+        self.stepped = active.numel()
+        # where the logit does not fall outward along the normal (a slope ≤ 0: the normal
+        # misses the surface there), or a secant step made it rise, the gradient takes over
+        newton = [active[slope[active] <= 0]]
+        active = active[slope[active] > 0]
+        f, s = score[active], slope[active]
+        for _ in range(self.steps):
+            if active.numel() == 0:
+                break
+            t = (f / s).clamp(-self.max_step, self.max_step)
+            moved = x[active] + t[:, None] * normal[active]
+            f_new, _, feat_new = self.avatar.occupancy_and_features(moved[None], cond)
+            f_new, feat_new = f_new[0], feat_new[0]
+            secant = (f - f_new) / torch.where(t.abs() > 1e-9, t, torch.ones_like(t))
+            good = (secant > 0) & torch.isfinite(f_new) & (t.abs() > 1e-9)
+            newton.append(active[~good])
+            active, f_new, s = active[good], f_new[good], secant[good]
+            x[active], feature[active] = moved[good], feat_new[good]
+            score[active], slope[active] = f_new, s
+            estimate = f_new.abs() / s
+            distance[active] = estimate
+            keep = estimate >= self.settled
+            active, f, s = active[keep], f_new[keep], s[keep]
+        newton.append(active[distance[active] > self.tolerance])  # the secant did not get there
+        newton = torch.cat(newton)
+        self.newton = newton.numel()
+        if newton.numel():
+            self._newton(x, newton, cond, distance, slope, feature)
+        return x[None], distance[None], slope[None], (embedded, feature[None])
 
     def _gradient(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
         with torch.enable_grad():
@@ -182,46 +236,18 @@ class SurfaceTracker:
             grad = torch.autograd.grad(logit.sum(), xg)[0]
         return logit.detach(), grad
 
-    def _newton(self, x: Tensor, cond: Tensor):
-        """Newton steps towards f = 0 where needed; returns the points (1, V, 3), an upper
-        estimate of their distance |f| / |∇f| (m) to the iso-surface (1, V), the gradient
-        norms (1, V) and the texture features at the returned points.
-
-        A point leaves the active set once its estimated distance before a step is below
-        ``settled`` (m; that step only brings it closer), so later steps touch only the few
-        points still moving; the others keep that small estimate.
-        """
-        x = x.detach().clone()
-        with torch.no_grad():
-            score, embedded, feature = self.avatar.occupancy_and_features(x, cond)
-        if self.grad_norm is None:  # just extracted: measure every vertex
-            grad_norm = torch.full(x.shape[:-1], float("inf"), device=x.device)
-            distance = grad_norm.clone()
-            active = torch.arange(x.shape[1], device=x.device)
-        else:
-            grad_norm = self.grad_norm.clone()
-            distance = score.abs() / (self.slack * grad_norm).clamp_min(1e-6)
-            active = (distance[0] >= self.settled).nonzero().squeeze(-1)
-        moved = active
+    def _newton(self, x: Tensor, index: Tensor, cond: Tensor, distance: Tensor, slope: Tensor,
+                feature: Tensor) -> None:  # fmt: skip
+        """Newton steps x ← x − f ∇f / |∇f|² (at most ``max_step`` each) for the vertices
+        ``index`` of x (V, 3), in place, with their distance |f| / |∇f|, slope (|∇f|, an upper
+        bound of the slope along any direction) and features (V, W) at the end."""
         for _ in range(self.steps):
-            if active.numel() == 0:
-                break
-            logit, grad = self._gradient(x[:, active], cond)
-            norm2 = grad.pow(2).sum(-1).clamp_min(1e-12)
-            step = (logit / norm2)[..., None] * grad
-            length = step.norm(dim=-1, keepdim=True)
-            step = step * (self.max_step / length.clamp_min(self.max_step))  # at most max_step
-            x[:, active] -= step
-            estimate = logit.abs() / norm2.sqrt()
-            distance[:, active] = estimate
-            grad_norm[:, active] = norm2.sqrt()
-            active = active[estimate[0] >= self.settled]
-        if active.numel():  # still moving after the last step: measure where they ended
-            logit, grad = self._gradient(x[:, active], cond)
-            grad_norm[:, active] = grad.norm(dim=-1)
-            distance[:, active] = logit.abs() / grad_norm[:, active].clamp_min(1e-6)
-        self.stepped = moved.numel()
-        if moved.numel():  # the texture features where the vertices moved
-            with torch.no_grad():
-                feature[:, moved] = self.avatar.occupancy_and_features(x[:, moved], cond)[2]
-        return x, distance, grad_norm, (embedded, feature)
+            logit, grad = self._gradient(x[None, index], cond)
+            norm2 = grad[0].pow(2).sum(-1).clamp_min(1e-12)
+            step = (logit[0] / norm2)[:, None] * grad[0]
+            step = step * (self.max_step / step.norm(dim=-1, keepdim=True).clamp_min(self.max_step))
+            x[index] -= step
+        logit, grad = self._gradient(x[None, index], cond)
+        slope[index] = grad[0].norm(dim=-1)
+        distance[index] = logit[0].abs() / slope[index].clamp_min(1e-6)
+        feature[index] = self.avatar.occupancy_and_features(x[None, index], cond)[2][0]

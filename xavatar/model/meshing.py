@@ -22,11 +22,16 @@ def extract_mesh(
     coarse: int = 32,
     batch: int = 100_000,
     band: float = 2.0,
+    max_closure: int = 64,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Iso-surface (level 0) of ``field(points (N, 3)) → logits (N,)`` inside the box.
 
     Returns vertices (V, 3), faces (F, 3) and the number of field evaluations.  ``band``: cells
-    whose |logit| at the coarser level is below ``band`` (or change sign) are refined.
+    whose |logit| at the coarser level is below ``band`` (or change sign) are refined.  The
+    grids halve from ``resolution`` down to the first below 2 × ``coarse`` (32 → 64 → 128 → 256).
+    On the finest grid, wherever the sign changes along a grid edge with an end that holds an
+    interpolated value, that end is evaluated too (up to ``max_closure`` rounds, until no such
+    edge is left), so every cell the surface crosses has its corners from the field.
     """
     lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     evaluations = 0
@@ -42,27 +47,55 @@ def extract_mesh(
         evaluations += len(pts)
         return out
 
-    res = coarse
+    # the levels halve down from the target (256 → 128 → 64 → 32), so that the finest band
+    # is evaluated once (a 2r − 1 ladder from the coarse grid would end 249 → 256: twice)
+    levels = [resolution]
+    while (levels[-1] + 1) // 2 >= coarse:
+        levels.append((levels[-1] + 1) // 2)
+    res = levels.pop()
     grid = np.stack(np.meshgrid(*(np.arange(res),) * 3, indexing="ij"), -1).reshape(-1, 3)
     values = evaluate(grid.astype(float), res).reshape(res, res, res)
-    while res < resolution:
-        new_res = min(2 * res - 1, resolution)
+    while levels:
+        new_res = levels.pop()
         up = F.interpolate(torch.from_numpy(values)[None, None], size=(new_res,) * 3,
                            mode="trilinear", align_corners=True)[0, 0].numpy()  # fmt: skip
-        # refine near the surface: a dilated mask of small |value| on the coarse grid
+        # refine near the surface: a mask of small |value| on the coarse grid, dilated by a
+        # cell except towards the finest grid, where the closure below finds what it misses
         near = torch.from_numpy((np.abs(values) < band).astype(np.float32))[None, None]
-        near = F.max_pool3d(near, 3, stride=1, padding=1)
+        if levels:
+            near = F.max_pool3d(near, 3, stride=1, padding=1)
         mask = F.interpolate(near, size=(new_res,) * 3, mode="nearest")[0, 0].numpy() > 0
         idx = np.argwhere(mask)
         if len(idx):
             up[mask] = evaluate(idx.astype(float), new_res)
         values, res = up, new_res
+        if not levels:  # the grid marching cubes runs on: no interpolated corner on a crossing
+            for _ in range(max_closure):
+                todo = _crossing_nodes(values) & ~mask
+                if not todo.any():
+                    break
+                values[todo] = evaluate(np.argwhere(todo).astype(float), res)
+                mask |= todo
     if values.max() <= 0 or values.min() >= 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), evaluations
     verts, faces, _, _ = measure.marching_cubes(values, level=0.0)
     verts = lo + verts / (res - 1) * (hi - lo)
     # occupancy grows inward: flip winding so normals point out
     return verts.astype(np.float32), faces[:, ::-1].astype(np.int64).copy(), evaluations
+
+
+def _crossing_nodes(values: np.ndarray) -> np.ndarray:
+    """(R, R, R) bool: grid nodes at an end of a grid edge along which ``values`` change sign."""
+    inside = values > 0
+    out = np.zeros_like(inside)
+    for axis in range(3):
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis], b[axis] = slice(None, -1), slice(1, None)
+        change = inside[tuple(a)] != inside[tuple(b)]
+        out[tuple(a)] |= change
+        out[tuple(b)] |= change
+    return out
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,10 +197,53 @@ class WindingNumber:
         return np.bincount(pt[above], np.sign(area[above]), len(p)).round().astype(np.int64)
 
 
+def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                           max_hits: int = 10_000) -> np.ndarray:  # fmt: skip
+    """Winding numbers (P,) int64 of the closed mesh (V, 3) / (F, 3) at points (P, 3), counted
+    as :class:`WindingNumber` counts them (a +z ray from each point; +1 per crossed triangle
+    facing +z, −1 per one facing −z) but with Embree's BVH ray caster: every ray is cast again
+    just past its last hit until it leaves the mesh.  Several times faster for one query
+    (the BVH is built per call; measured in benchmarks/bench_animate.py).  Float32; points are
+    jittered by 1e-6 m in xy so that no ray runs exactly through an edge.  Needs embreex.
+    """
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    out = np.zeros(len(points), np.int64)
+    if len(faces) == 0 or len(points) == 0:
+        return out
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
+    tri = vertices[faces]
+    ab, ac = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    facing = np.sign(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]).astype(np.int64)  # +1: +z
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, vertices.astype(np.float32), faces.astype(np.int32))
+    origins = points.copy()
+    origins[:, :2] += np.random.default_rng(0).uniform(-1e-6, 1e-6, (len(points), 2))
+    origins = origins.astype(np.float32)
+    up = np.tile(np.float32([0.0, 0.0, 1.0]), (len(points), 1))
+    active = np.arange(len(points))
+    for _ in range(max_hits):
+        if not len(active):
+            break
+        hit = scene.run(origins[active], up[active], output=1)
+        crossed = hit["primID"] >= 0
+        active, prim = active[crossed], hit["primID"][crossed]
+        out[active] += facing[prim]
+        origins[active, 2] += hit["tfar"][crossed] + 1e-6  # just past the crossing
+    return out
+
+
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Winding numbers (P,) of the closed mesh (V, 3) / (F, 3) at points (P, 3)
-    (:class:`WindingNumber`, for one query)."""
-    return WindingNumber(vertices, faces)(points)
+    """Winding numbers (P,) of the closed mesh (V, 3) / (F, 3) at points (P, 3), for one
+    query: :func:`embree_winding_numbers` where embreex is installed, else
+    :class:`WindingNumber` (the reference; numpy only)."""
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        return WindingNumber(vertices, faces)(points)
+    return embree_winding_numbers(vertices, faces, points)
 
 
 def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-3
