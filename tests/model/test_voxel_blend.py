@@ -69,6 +69,30 @@ class _NoFastPath(torch.nn.Module):
         return self.field(x)
 
 
+def test_pre_blend_is_reused_only_for_the_same_transforms_and_weights():
+    """Without autograd one blend serves every search of the same tfs tensor; a new tensor,
+    an in-place change of tfs, or changed voxel logits each get a fresh (correct) blend."""
+    field, tfs = _field(), _transforms(2)
+
+    def fresh(t):
+        return [lbs.blend_rows(w, t).flatten(-2) for w in field.voxel_weights()]
+
+    with torch.no_grad():
+        first = field.pre_blend(tfs)
+        assert field.pre_blend(tfs) is first  # the same step's next search
+        other = tfs.clone()
+        assert field.pre_blend(other) is not first  # another tensor, equal values
+        tfs[0, 1, 0, 3] += 0.5  # in place: the cached blend is stale
+        for got, want in zip(field.pre_blend(tfs), fresh(tfs), strict=True):
+            assert_close(got, want, rtol=0, atol=1e-12)
+        kept = field.pre_blend(tfs)
+        field.logits[1].add_(0.3)  # an optimiser step
+        assert field.pre_blend(tfs) is not kept
+        for got, want in zip(field.pre_blend(tfs), fresh(tfs), strict=True):
+            assert_close(got, want, rtol=0, atol=1e-12)
+    assert field.pre_blend(tfs) is not field.pre_blend(tfs)  # with autograd: never cached
+
+
 def test_search_with_pre_blended_voxels_equals_search_with_blended_weights():
     field, tfs = _field(), _transforms(2, scale=0.3)
     g = torch.Generator().manual_seed(3)

@@ -15,6 +15,8 @@ Two fields with one interface ``weights(xc) → (…, J)``:
   head (finger-level detail at a fraction of the cost); ``quick`` preset.
 """
 
+import weakref
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -222,6 +224,8 @@ class VoxelSkinningField(nn.Module):
             [nn.Parameter(torch.zeros(d * h * w, channels)) for d, h, w in self.grids.res]
         )
         self._cache: dict = {}
+        # (weakref to tfs, its version, the voxel weights list, the blend): see pre_blend
+        self._blend_cache: tuple | None = None
 
     def voxel_weights(self) -> list[Tensor]:
         """Per-voxel weights (V_k, J) for each box; recomputed only when parameters change."""
@@ -253,6 +257,7 @@ class VoxelSkinningField(nn.Module):
     def clear_cache(self) -> None:
         """Forget cached voxel weights (call once per training step, before the forward)."""
         self._cache = {}
+        self._blend_cache = None
 
     def forward(self, xc: Tensor) -> Tensor:
         shape = xc.shape[:-1]
@@ -264,8 +269,18 @@ class VoxelSkinningField(nn.Module):
 
         The voxel fast path: ``blended_at`` interpolates these 12 channels instead of J weights,
         which equals ``lbs.blend_rows(self(x), tfs)`` (up to rounding) because interpolation is
-        linear."""
-        return [lbs.blend_rows(w, tfs).flatten(-2) for w in self.voxel_weights()]
+        linear.  Without autograd the result is kept for the next call with the same ``tfs``
+        tensor (same object, unmodified) and the same voxel weights: a training step's searches
+        (registration starts, then each init group's fallback) share one blend."""
+        weights = self.voxel_weights()
+        if torch.is_grad_enabled():
+            return [lbs.blend_rows(w, tfs).flatten(-2) for w in weights]
+        hit = self._blend_cache
+        if hit is not None and hit[0]() is tfs and hit[1] == tfs._version and hit[2] is weights:
+            return hit[3]
+        blended = [lbs.blend_rows(w, tfs).flatten(-2) for w in weights]
+        self._blend_cache = (weakref.ref(tfs), tfs._version, weights, blended)
+        return blended
 
     def blended_at(self, pre: list[Tensor], x: Tensor, batch: Tensor) -> Tensor:
         """Σ_j w_j(x) B_j (K, 3, 4) for rows x (K, 3) of frames ``batch`` (K,)."""
@@ -285,4 +300,4 @@ class VoxelSkinningField(nn.Module):
     def set_weights(self, k: int, weights: Tensor) -> None:
         """Set box k's voxels to the logits of ``weights`` (V_k, J) (rows sum to 1)."""
         self.logits[k].copy_(self.softmax.inverse(weights) / SOFT_BLEND)
-        self._cache = {}
+        self.clear_cache()
