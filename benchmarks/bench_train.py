@@ -11,7 +11,8 @@ memory.  The paper reports 1.29 vs 3.85 s/it (≈3×) on a GPU.
 
 ``--throughput STEPS`` (issue 12): the quick preset at the quick demo's sizes trained STEPS steps
 on the reference path (every point searches from its part's init bones; eight-corner voxel
-lookups) and on the fast one (registration starts, fused ``grid_sample`` lookups), then the
+lookups; a voxel pre-blend per search) and on the fast one (registration starts, fused
+``grid_sample`` lookups, one pre-blend per step), then the
 fast one again for the reference's wall time; s/it, points/s and held-out occupancy accuracy
 of each (the same held-out points).  ``--subject`` reuses a subject folder (default: the quick
 demo's subject, synthesised).  Writes benchmarks/results/train.json (throughput:
@@ -34,7 +35,7 @@ from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
 from xavatar.methods import get_method, set_fields
 from xavatar.model.avatar import XAvatar
-from xavatar.model.skinning import VoxelGrids
+from xavatar.model.skinning import VoxelGrids, VoxelSkinningField
 from xavatar.train import losses as L
 from xavatar.train.data import load_frames, sample_batch
 from xavatar.train.init import initialise
@@ -82,13 +83,13 @@ def _quick_run(subject: Path, out: Path, steps: int, fast: bool) -> dict:
     config = method.config("quick")
     set_fields(config, {**demo_settings(quick=True).overrides, "train.val_every": steps,
                         "train.registration_starts": fast})  # fmt: skip
-    VoxelGrids.fused = fast
+    VoxelGrids.fused = VoxelSkinningField.reuse_blend = fast
     try:
         start = time.perf_counter()
         run = method.fit(subject, out, config, max_steps=steps)
         wall = time.perf_counter() - start
     finally:
-        VoxelGrids.fused = True
+        VoxelGrids.fused = VoxelSkinningField.reuse_blend = True
     points = config.train.points_per_frame * config.train.frames_per_batch
     return {"steps": steps, "wall_s": wall, "s_per_it": run["s_per_it"],
             "points_per_s": points / run["s_per_it"],
@@ -111,10 +112,11 @@ def throughput(args, tmp: Path) -> dict:
               "subject": str(subject), "reference": ref, "fast": fast,
               "fast_equal_wall": fast_equal,
               "throughput_ratio": fast["points_per_s"] / ref["points_per_s"],
-              "note": "same machine, same run; reference = part-aware init sets and "
-                      "eight-corner voxel lookups, fast = registration starts and grid_sample "
-                      "lookups (both with the one-gather corner sum, voxel weights once per "
-                      "step, fused Adam)"}  # fmt: skip
+              "note": "same machine, same run; reference = part-aware init sets, "
+                      "eight-corner voxel lookups and a voxel pre-blend per search, fast = "
+                      "registration starts, grid_sample lookups and one pre-blend per step "
+                      "(both with the one-gather corner sum, voxel weights once per step, "
+                      "fused Adam)"}  # fmt: skip
     for name in ("reference", "fast", "fast_equal_wall"):
         r = report[name]
         print(f"{name:16s} {r['steps']:4d} steps {r['wall_s']:6.0f} s  {r['s_per_it']:.2f} s/it  "

@@ -215,6 +215,10 @@ class VoxelSkinningField(nn.Module):
         boxes: list of (min (3,), max (3,), resolution (D, H, W)); box 0 = the whole body.
     """
 
+    #: Reuse a pre-blend across calls (see :meth:`pre_blend`); off: a blend per call (the
+    #: reference path of benchmarks/bench_train.py --throughput).
+    reuse_blend = True
+
     def __init__(self, parents: list[int], boxes) -> None:
         super().__init__()
         self.softmax = HierarchicalSoftmax(parents)
@@ -273,7 +277,7 @@ class VoxelSkinningField(nn.Module):
         tensor (same object, unmodified) and the same voxel weights: a training step's searches
         (registration starts, then each init group's fallback) share one blend."""
         weights = self.voxel_weights()
-        if torch.is_grad_enabled():
+        if torch.is_grad_enabled() or not self.reuse_blend:
             return [lbs.blend_rows(w, tfs).flatten(-2) for w in weights]
         hit = self._blend_cache
         if hit is not None and hit[0]() is tfs and hit[1] == tfs._version and hit[2] is weights:
