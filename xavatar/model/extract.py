@@ -3,8 +3,8 @@
 * ``fast`` — marching cubes of the canonical occupancy conditioned on the frame's θ_b and ψ,
   then forward skinning of the canonical mesh with the learned weights (no root finding);
 * ``track`` — as ``fast``, but the canonical surface is extracted once per sequence and then
-  moved onto each frame's iso-surface by a few Newton steps along the occupancy gradient
-  (:class:`SurfaceTracker`), re-extracted when tracking fails;
+  moved onto each frame's iso-surface by a few secant steps along its normals (gradient Newton
+  steps where those fail; :class:`SurfaceTracker`), re-extracted when tracking fails;
 * ``exact`` — marching cubes directly on a posed-space grid, every query root-found with the
   full init set (much slower: the field itself rather than a skinned mesh).
 
