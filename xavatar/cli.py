@@ -144,9 +144,9 @@ def animate(
         out: output folder for the meshes (and PNG / MP4).
         resolution: marching-cubes resolution (multi-resolution from 32³).
         mode: track (canonical surface extracted once per motion, then moved onto each frame's
-            iso-surface by secant steps along its normals; re-extracted where that fails), fast (marching cubes
-            of the canonical surface every frame, then forward skinning: the reference for
-            track) or exact (root finding on a posed grid).
+            iso-surface by secant steps along its normals; re-extracted where that fails),
+            fast (marching cubes of the canonical surface every frame, then forward skinning:
+            the reference for track) or exact (root finding on a posed grid).
         render: also write a PNG render per frame.
         video: also write animation.mp4 (H.264, through imageio-ffmpeg).
         every: use every n-th frame (≥ 1).
