@@ -59,7 +59,7 @@ def _surface_distance_mm(a_vertices, a_faces, b_vertices, b_faces):
 
 
 def test_tracked_surface_matches_per_frame_extraction(anny_body):
-    """Track mode (extract once, then Newton steps per frame) against per-frame marching cubes
+    """Track mode (extract once, then secant steps per frame) against per-frame marching cubes
     (fast mode, the reference) over frames whose condition changes."""
     from xavatar.methods import get_method
     from xavatar.model.extract import SurfaceTracker
@@ -89,7 +89,7 @@ def test_tracked_surface_matches_per_frame_extraction(anny_body):
         _, embedded, feature = avatar.occupancy_and_features(tracker.vertices, cond[2:3])
     assert torch.allclose(tracker.features[1], feature, atol=1e-5)
     assert torch.allclose(tracker.features[0], embedded)
-    # the same condition again: the surface is already there, no vertex takes a gradient step
+    # the same condition again: the surface is already there, no vertex steps
     posed_mesh(avatar, cond[2:3], posed.bone_transforms[2:3], 64, "track", tracker=tracker)
     assert tracker.extractions == 1 and tracker.stepped < 0.01 * tracker.vertices.shape[1]
     assert (moved[2] - moved[0]).norm(dim=-1).max() > 1e-3  # the surface did move
