@@ -99,3 +99,44 @@ def test_tracked_surface_matches_per_frame_extraction(anny_body):
         posed_mesh(avatar, cond[i : i + 1], posed.bone_transforms[i : i + 1], 64, "track",
                    tracker=strict)  # fmt: skip
     assert strict.extractions == 2
+
+
+def test_tracked_vertices_stay_on_the_surface_over_a_sequence(anny_body):
+    """Eight frames of a slowly changing condition: no tracked vertex wanders off — the
+    farthest one stays within a grid cell of the per-frame extraction on every frame, also
+    where the normals point the wrong way (those vertices take gradient steps instead of
+    drifting along them)."""
+    import trimesh
+
+    from xavatar.methods import get_method
+    from xavatar.model.extract import SurfaceTracker, canonical_surface
+
+    torch.manual_seed(0)
+    avatar = XAvatar(get_method("xavatar").config("quick").model, anny_body).eval()
+    with torch.no_grad():
+        for prm in avatar.shape_net.parameters():
+            prm.mul_(1.5)
+    frames = 8
+    p = anny_body.zero_params(frames)
+    ramp = torch.linspace(0, 1, frames)
+    p.body_pose[:, :6] = 0.6 * ramp[:, None]
+    p.expression[:, :4] = 0.8 * ramp[:, None]
+    with torch.no_grad():
+        cond = anny_body.condition(p)
+    tracker = SurfaceTracker(avatar, 64)
+    cell = float((avatar.bbox_max - avatar.bbox_min).max()) / 63
+    worst = []
+    for i in range(frames):
+        if i == 2:  # a patch whose normals point inwards (its faces' winding flipped): along
+            # them the logit rises; those vertices must take gradient steps, not drift
+            x = tracker.vertices[0, :, 0].numpy()
+            patch = (x[tracker.faces] > np.percentile(x, 95)).all(1)
+            tracker.faces = tracker.faces.copy()
+            tracker.faces[patch] = tracker.faces[patch][:, ::-1]
+        xc, _ = tracker.surface(cond[i : i + 1])
+        v_ref, f_ref = canonical_surface(avatar, cond[i : i + 1], 64)
+        d = trimesh.proximity.closest_point(trimesh.Trimesh(v_ref, f_ref, process=False),
+                                            xc[0].numpy())[1]  # fmt: skip
+        worst.append(d.max())
+    assert tracker.extractions == 1
+    assert max(worst) < cell, (worst, cell)
