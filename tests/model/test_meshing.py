@@ -1,6 +1,8 @@
 """Mesh operations: winding numbers of self-intersecting meshes, and removing the surface that
 lies inside another part of a mesh (the union a forward-skinned surface stands for)."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 import torch
@@ -19,6 +21,9 @@ BACKENDS = {
     "grid": lambda v, f, p: WindingNumber(v, f)(p),
     "embree": embree_winding_numbers,
 }
+#: embreex is a dependency on x86_64 only (pyproject.toml)
+needs_embree = pytest.mark.skipif(importlib.util.find_spec("embreex") is None,
+                                  reason="embreex is not installed")  # fmt: skip
 
 CENTRE_B = np.array([0.12, 0.03, 0.01])
 
@@ -34,7 +39,8 @@ def _two_spheres():
     return v, f
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [pytest.param(b, marks=needs_embree) if b == "embree" else b
+                                     for b in BACKENDS])  # fmt: skip
 def test_winding_numbers_count_overlapping_sheets(backend):
     v, f = _two_spheres()
     points = np.array([
@@ -52,7 +58,8 @@ def test_winding_numbers_count_overlapping_sheets(backend):
     assert parity.tolist() == [True, True, False]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [pytest.param(b, marks=needs_embree) if b == "embree" else b
+                                     for b in BACKENDS])  # fmt: skip
 def test_winding_numbers_match_the_analytic_inside_of_a_sphere(backend):
     sphere = trimesh.creation.icosphere(5, 0.3)
     sphere.apply_translation([0.05, 0.2, -0.1])
@@ -65,6 +72,7 @@ def test_winding_numbers_match_the_analytic_inside_of_a_sphere(backend):
     assert np.array_equal(w[clear] == 1, radius[clear] < 0.3)
 
 
+@needs_embree
 def test_winding_number_backends_agree_on_a_knot_of_sheets():
     """Five overlapping spheres of a coarse tessellation (winding numbers 0–5), queried at
     their own vertices pushed 1 mm out (what remove_interior asks) and at random points: the
