@@ -196,8 +196,8 @@ class SurfaceTracker:
             active = torch.arange(len(x), device=dev)
         else:
             slope = self.slope[0].clone()
-            distance = score.abs() / (self.slack * slope).clamp_min(1e-6)
-            active = (distance >= self.settled).nonzero().squeeze(-1)
+            cautious = score.abs() / (self.slack * slope).clamp_min(1e-6)  # the slope may fall
+            active = (cautious >= self.settled).nonzero().squeeze(-1)
         distance = score.abs() / slope.clamp_min(1e-6)
         self.stepped = active.numel()
         # where the logit does not fall outward along the normal (a slope ≤ 0: the normal

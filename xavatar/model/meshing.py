@@ -124,6 +124,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
+def _signed_xy_area2(tri: np.ndarray) -> np.ndarray:
+    """Twice the signed xy-projected area of triangles (F, 3, 3): > 0 where a face looks +z."""
+    ab, ac = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    return ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+
+
 class WindingNumber:
     """Winding numbers of a closed triangle mesh (V, 3) / (F, 3), for repeated queries.
 
@@ -139,10 +145,7 @@ class WindingNumber:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         tri = np.asarray(vertices, np.float64)[np.asarray(faces)]  # (F, 3, 3)
         self.a, self.b, self.c = tri[:, 0], tri[:, 1], tri[:, 2]
-        a, b, c = self.a, self.b, self.c
-        # twice the signed xy area: > 0 where the face looks towards +z
-        ab, ac = b - a, c - a
-        self.nz = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+        self.nz = _signed_xy_area2(tri)  # > 0 where the face looks towards +z
         self.empty = len(tri) == 0
         if self.empty:
             return
@@ -214,9 +217,7 @@ def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.n
     if len(faces) == 0 or len(points) == 0:
         return out
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
-    tri = vertices[faces]
-    ab, ac = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    facing = np.sign(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]).astype(np.int64)  # +1: +z
+    facing = np.sign(_signed_xy_area2(vertices[faces])).astype(np.int64)  # +1: looks +z
     scene = rtcore_scene.EmbreeScene()
     TriangleMesh(scene, vertices.astype(np.float32), faces.astype(np.int32))
     origins = points.copy()
