@@ -354,3 +354,24 @@ def test_lr_decay_is_a_cosine_from_the_warm_up_to_the_final_factor():
     assert abs(lr_decay(115, 30, 201, 0.1) - 0.55) < 1e-12  # half way: the mean
     assert lr_decay(500, 30, 201, 0.1) == pytest.approx(0.1)  # a resumed run past the end
     assert all(lr_decay(s, 30, 201, 1.0) == 1.0 for s in (0, 100, 200))  # constant
+
+
+def test_part_skinning_lr_scale_moves_only_the_body_grid_at_zero(tiny_subject, tmp_path):
+    """``part_skinning_lr_scale`` 0 freezes the voxel field's hand and head grids (the body
+    grid and the networks keep learning); 1 trains them all."""
+    grids = {}
+    for scale in (0.0, 1.0):
+        for steps in (1, 3):
+            out = tmp_path / f"run_{scale}_{steps}"
+            XAVATAR.fit(tiny_subject, out, small_config(train__steps=steps,
+                                                        train__val_every=steps,
+                                                        train__part_skinning_lr_scale=scale))
+            model, _ = load_run(out)
+            grids[scale, steps] = [p.detach().clone()
+                                   for p in model.avatar.deformer.skinning.logits]
+    for scale in (0.0, 1.0):
+        first, later = grids[scale, 1], grids[scale, 3]
+        assert len(first) == 4  # body, both hands, head
+        assert not torch.equal(first[0], later[0])  # the body grid learns at either scale
+        parts_moved = [not torch.equal(a, b) for a, b in zip(first[1:], later[1:], strict=True)]
+        assert all(parts_moved) if scale == 1.0 else not any(parts_moved)

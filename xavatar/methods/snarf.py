@@ -28,8 +28,12 @@ def snarf_config(base: NeuralConfig) -> NeuralConfig:
     # and no level loss (our addition to X-Avatar's training, TrainConfig.level_points):
     # measured on the quick demo it made SNARF worse (All CD 9.63 → 10.18 mm) and slower
     # (1.7 → 2.3 s/it), and the baseline keeps what serves it best
+    # and its part grids at the full skinning rate: SNARF has to learn its finger and jaw
+    # weights from the occupancy alone, through those grids (X-Avatar starts from the full
+    # rig's and slows them down, TrainConfig.part_skinning_lr_scale)
     cfg.train = replace(cfg.train, part_aware=False, rig="body_only", lambda_surface=0.0,
-                        registration_starts=False, level_points=0)  # fmt: skip
+                        registration_starts=False, level_points=0,
+                        part_skinning_lr_scale=1.0)  # fmt: skip
     return cfg
 
 

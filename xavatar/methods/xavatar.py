@@ -47,6 +47,9 @@ QUICK = NeuralConfig(
         normal_points=100,
         color_points=1000,
         lambda_tv=0.1,
+        # hand and head grids at a fifth of the rate: at the full rate they drift after
+        # ~150 steps until the correspondence search fails there (TrainConfig)
+        part_skinning_lr_scale=0.2,
         grad_clip=1.0,
         lr=2e-3,
         warmup_steps=30,
@@ -72,8 +75,8 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     λ 0.1, no bone occupancy loss; on-surface samples only."""
     cfg = copy_config(base)
     # registration starts (issue 12), the texture feature grid, the expression prior, the
-    # colour-sample count and the skinning total variation (issue 11) stay as they were in
-    # RGB-D mode until they are measured there
+    # colour-sample count, the skinning total variation (issue 11) and the part grids'
+    # slower skinning rate stay as they were in RGB-D mode until they are measured there
     # the displaced prior is fitted to scans, which RGB-D mode does not have
     prior = "body" if cfg.model.geometry_prior == "displaced" else cfg.model.geometry_prior
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
@@ -83,7 +86,8 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
         color_registration_starts=False, level_points=0,  # its L1 on the SDF is the same idea
-        lambda_tv=0.0, color_points=color_points or base.train.color_points,
+        lambda_tv=0.0, part_skinning_lr_scale=1.0,
+        color_points=color_points or base.train.color_points,
         rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip
     return cfg

@@ -33,6 +33,14 @@ class TrainConfig:
     """Std of the Gaussian offsets of near-surface samples (m)."""
     lr: float = 1e-3
     """Adam learning rate."""
+    part_skinning_lr_scale: float = 1.0
+    """Learning rate of a voxel skinning field's hand and head grids as a multiple of ``lr``
+    (1: one rate for all, as X-Avatar; the body grid always has ``lr``).  The skinning field
+    learns only through the implicit correction of the occupancy and level terms; at the
+    full rate the fine part grids drift over a few hundred steps until forward skinning
+    folds there (measured on the quick demo's subject, 400 steps: face and mouth points
+    whose correspondence search fails 0.2 % → 2.3 %, Hands CD 1.1 → 2.4 mm), while the
+    body grid needs its rate for loose clothing."""
     grad_clip: float = 0.1
     """Gradient-norm clipping (0: off)."""
     warmup_steps: int = 0

@@ -36,6 +36,7 @@ from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
 from xavatar.model.avatar import XAvatar, sdf_from_score
+from xavatar.model.skinning import VoxelSkinningField
 from xavatar.progress import Progress
 from xavatar.run import (
     BodySpec,
@@ -419,6 +420,16 @@ class Trainer:
                 self.step_module, find_unused_parameters=True
             )
         groups = [{"params": list(self.avatar.parameters()), "lr": self.cfg.lr}]
+        skinning = self.avatar.deformer.skinning
+        if self.cfg.part_skinning_lr_scale != 1.0 and isinstance(skinning, VoxelSkinningField):
+            parts = {id(q) for q in list(skinning.logits)[1:]}  # box 0 is the whole body
+            groups = [
+                {"params": [q for q in self.avatar.parameters() if id(q) not in parts],
+                 "lr": self.cfg.lr},
+                {"params": list(skinning.logits)[1:],
+                 "lr": self.cfg.lr * self.cfg.part_skinning_lr_scale},
+            ]  # fmt: skip
+        self.network_groups = len(groups)
         if self.poses is not None:  # a second group: the pose offsets, at their own rate
             groups.append({"params": list(self.poses.parameters()), "lr": self.cfg.pose_lr})
         self.base_lrs = [g["lr"] for g in groups]
@@ -481,8 +492,8 @@ class Trainer:
         warm = min(1.0, (step + 1) / c.warmup_steps) if c.warmup_steps else 1.0
         # the networks' rate may decay (lr_final); the pose offsets follow their own schedule
         network = warm * lr_decay(step, c.warmup_steps, c.steps, c.lr_final)
-        for group, lr, factor in zip(self.opt.param_groups, self.base_lrs,
-                                     (network, warm * pose_decay(step, c.pose_decay_steps)),
+        factors = [network] * self.network_groups + [warm * pose_decay(step, c.pose_decay_steps)]
+        for group, lr, factor in zip(self.opt.param_groups, self.base_lrs, factors,
                                      strict=False):  # fmt: skip
             group["lr"] = lr * factor
         terms = self.step_module(batch, cond, tfs, step)
