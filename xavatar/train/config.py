@@ -38,9 +38,10 @@ class TrainConfig:
     (1: one rate for all, as X-Avatar; the body grid always has ``lr``).  The skinning field
     learns only through the implicit correction of the occupancy and level terms; at the
     full rate the fine part grids drift over a few hundred steps until forward skinning
-    folds there (measured on the quick demo's subject, 400 steps: face and mouth points
-    whose correspondence search fails 0.2 % → 2.3 %, Hands CD 1.1 → 2.4 mm), while the
-    body grid needs its rate for loose clothing."""
+    folds there (measured on the quick demo's subject, 135 → 400 steps: inside face / mouth
+    points whose correspondence search fails 0.06 / 0.12 % → 1.0 / 2.1 %, Hands CD 1.1 →
+    2.4 mm; at 0.2: 0.04 / 0.08 %, 1.25 mm), while the body grid needs its rate for loose
+    clothing (docs/evaluation.md, "Why longer training hurt the hands")."""
     grad_clip: float = 0.1
     """Gradient-norm clipping (0: off)."""
     warmup_steps: int = 0
