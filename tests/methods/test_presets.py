@@ -74,6 +74,8 @@ def test_snarf_is_x_avatar_with_its_four_differences():
             expected.add("train.registration_starts")
         if x["train"]["level_points"]:  # X-Avatar's level loss (ours) is not SNARF's
             expected.add("train.level_points")
+        if x["train"]["part_skinning_lr_scale"] != 1.0:  # SNARF learns its fingers there
+            expected.add("train.part_skinning_lr_scale")
         assert diff == expected
         assert not s["train"]["registration_starts"]
         assert s["model"]["condition"] == "pose" and s["train"]["rig"] == "body_only"
