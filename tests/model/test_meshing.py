@@ -24,6 +24,8 @@ BACKENDS = {
 #: embreex is a dependency on x86_64 only (pyproject.toml)
 needs_embree = pytest.mark.skipif(importlib.util.find_spec("embreex") is None,
                                   reason="embreex is not installed")  # fmt: skip
+#: every backend, the Embree one skipped without embreex
+BACKEND_PARAMS = [pytest.param(b, marks=needs_embree) if b == "embree" else b for b in BACKENDS]
 
 CENTRE_B = np.array([0.12, 0.03, 0.01])
 
@@ -39,8 +41,7 @@ def _two_spheres():
     return v, f
 
 
-@pytest.mark.parametrize("backend", [pytest.param(b, marks=needs_embree) if b == "embree" else b
-                                     for b in BACKENDS])  # fmt: skip
+@pytest.mark.parametrize("backend", BACKEND_PARAMS)
 def test_winding_numbers_count_overlapping_sheets(backend):
     v, f = _two_spheres()
     points = np.array([
@@ -58,8 +59,7 @@ def test_winding_numbers_count_overlapping_sheets(backend):
     assert parity.tolist() == [True, True, False]
 
 
-@pytest.mark.parametrize("backend", [pytest.param(b, marks=needs_embree) if b == "embree" else b
-                                     for b in BACKENDS])  # fmt: skip
+@pytest.mark.parametrize("backend", BACKEND_PARAMS)
 def test_winding_numbers_match_the_analytic_inside_of_a_sphere(backend):
     sphere = trimesh.creation.icosphere(5, 0.3)
     sphere.apply_translation([0.05, 0.2, -0.1])

@@ -419,18 +419,17 @@ class Trainer:
             self.step_module = nn.parallel.DistributedDataParallel(
                 self.step_module, find_unused_parameters=True
             )
-        groups = [{"params": list(self.avatar.parameters()), "lr": self.cfg.lr}]
         skinning = self.avatar.deformer.skinning
+        slow = []  # the voxel field's part grids (box 0 is the whole body), at their own rate
         if self.cfg.part_skinning_lr_scale != 1.0 and isinstance(skinning, VoxelSkinningField):
-            parts = {id(q) for q in list(skinning.logits)[1:]}  # box 0 is the whole body
-            groups = [
-                {"params": [q for q in self.avatar.parameters() if id(q) not in parts],
-                 "lr": self.cfg.lr},
-                {"params": list(skinning.logits)[1:],
-                 "lr": self.cfg.lr * self.cfg.part_skinning_lr_scale},
-            ]  # fmt: skip
+            slow = list(skinning.logits)[1:]
+        slow_ids = {id(q) for q in slow}
+        groups = [{"params": [q for q in self.avatar.parameters() if id(q) not in slow_ids],
+                   "lr": self.cfg.lr}]  # fmt: skip
+        if slow:
+            groups.append({"params": slow, "lr": self.cfg.lr * self.cfg.part_skinning_lr_scale})
         self.network_groups = len(groups)
-        if self.poses is not None:  # a second group: the pose offsets, at their own rate
+        if self.poses is not None:  # a last group: the pose offsets, at their own rate
             groups.append({"params": list(self.poses.parameters()), "lr": self.cfg.pose_lr})
         self.base_lrs = [g["lr"] for g in groups]
         # the fused kernel: one pass over the ~12M voxel logits instead of a dozen (CPU and CUDA)
