@@ -120,3 +120,30 @@ def test_displaced_prior_is_the_clothed_surface(prior, anny_body):
     plain = XAvatar(cfg, anny_body).prior
     for a, b in zip(plain.sdf, prior.sdf, strict=True):
         assert torch.equal(a, b)
+
+
+def test_several_surfaces_combine_by_their_median_distance():
+    """The ``scans`` prior's grids hold the per-voxel median of its surfaces' signed distances:
+    of three concentric spheres (8, 12, 16 cm) the middle one, inside and outside, and one
+    stray surface of three (a far blob) does not enter.  Distances beyond the exact band come
+    from the sparse sample and stay within a few millimetres."""
+    from xavatar.model.prior import BodySDFPrior
+
+    spheres = [trimesh.creation.icosphere(4, r) for r in (0.08, 0.12, 0.16)]
+    blob = trimesh.creation.icosphere(3, 0.03)
+    blob.apply_translation([0.2, 0.0, 0.0])
+    strays = [spheres[1], spheres[1], blob]
+    box = [(torch.tensor([-0.3, -0.3, -0.3]), torch.tensor([0.3, 0.3, 0.3]), (40, 40, 40))]
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2000, 3))
+    x = x / np.linalg.norm(x, axis=1, keepdims=True) * rng.uniform(0.02, 0.28, (2000, 1))
+    for surfaces in (spheres, strays):
+        prior = BodySDFPrior(surfaces[0].vertices, surfaces[0].faces, box, samples=100_000,
+                             surfaces=[(m.vertices, m.faces) for m in surfaces])  # fmt: skip
+        with torch.no_grad():
+            got = prior.distance(torch.from_numpy(x).float()).numpy()
+        true = np.linalg.norm(x, axis=1) - 0.12
+        # grid interpolation (1.5 cm voxels) + the sphere's facets + the sparse sample
+        assert np.abs(got - true).max() < 0.008, np.abs(got - true).max()
+        assert np.median(np.abs(got - true)) < 0.002
+        assert ((got < 0) == (true < 0))[np.abs(true) > 0.01].all()

@@ -3,7 +3,7 @@ expression conditioning, full-rig skinning supervision (fingers, jaw, eyes).
 
 Presets: ``paper`` reproduces the published sizes (for GPUs); ``quick`` is the same method sized
 for a 2-core CPU (smaller fields, a voxel skinning field with a total-variation term, a
-geometry prior — the SDF of the body plus the clothing offsets fitted to the train scans —
+geometry prior — the median SDF of a few train scans carried into the canonical pose —
 that follows the body model's expressions, a texture feature grid, fewer points and steps,
 correspondence searches that start from the registration, a level loss that puts the surface
 through scan points).  Each has an
@@ -31,7 +31,9 @@ QUICK = NeuralConfig(
         color_grid_channels=4,
         skinning="voxel",
         voxel_part_res=(24, 24, 24),  # hands and head: 16³ is ~1.6 cm a voxel, wider than a finger
-        geometry_prior="displaced",
+        # the SDF of a few train scans carried into the canonical pose: the skirt that no
+        # body-vertex offset can reach is there from step 0 (ModelConfig.geometry_prior)
+        geometry_prior="scans",
         prior_expressions=True,
         support_distance=0.2,
         broyden_steps=30,
@@ -77,8 +79,9 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     # registration starts (issue 12), the texture feature grid, the expression prior, the
     # colour-sample count, the skinning total variation (issue 11) and the part grids'
     # slower skinning rate stay as they were in RGB-D mode until they are measured there
-    # the displaced prior is fitted to scans, which RGB-D mode does not have
-    prior = "body" if cfg.model.geometry_prior == "displaced" else cfg.model.geometry_prior
+    # the displaced and scans priors are fitted to scans, which RGB-D mode does not have
+    prior = cfg.model.geometry_prior
+    prior = "body" if prior in ("displaced", "scans") else prior
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
                         prior_expressions=False, geometry_prior=prior)  # fmt: skip
     cfg.train = replace(

@@ -38,7 +38,7 @@ def sdf_from_score(score: Tensor) -> Tensor:
 
 
 #: Geometry priors: the MLP is a residual on a precomputed signed distance (model/prior.py).
-PRIORS = ("body", "displaced")
+PRIORS = ("body", "displaced", "scans")
 
 
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
@@ -65,11 +65,14 @@ class XAvatar(nn.Module):
     """
 
     def __init__(self, cfg: ModelConfig, body: BodyModel,
-                 prior_vertices: np.ndarray | None = None) -> None:  # fmt: skip
+                 prior_vertices: np.ndarray | None = None,
+                 prior_surfaces: list | None = None) -> None:  # fmt: skip
         """``prior_vertices`` (V, 3): the canonical surface of the ``displaced`` geometry prior
-        (:func:`xavatar.train.displacements.canonical_displaced_vertices`); without them
-        the prior starts from the naked body, as when a checkpoint is about to be loaded
-        (its state holds the prior's distances)."""
+        (:func:`xavatar.train.displacements.canonical_displaced_vertices`); ``prior_surfaces``
+        [(vertices, faces)]: the ``scans`` prior's carried train scans
+        (:func:`xavatar.train.displacements.canonical_scans`), median-combined.  Without
+        either the prior starts from the naked body, as when a checkpoint is about to be
+        loaded (its state holds the prior's distances)."""
         super().__init__()
         self.cfg = cfg
         cond_dim = body.condition_dim
@@ -101,7 +104,8 @@ class XAvatar(nn.Module):
                 prior_vertices = body.canonical_vertices.detach().cpu().numpy()
             self.prior = BodySDFPrior(np.asarray(prior_vertices, np.float32), faces,
                                       boxes, support=cfg.support_distance,
-                                      expression_basis=basis, expression_box=boxes[-1])  # fmt: skip
+                                      expression_basis=basis, expression_box=boxes[-1],
+                                      surfaces=prior_surfaces)  # fmt: skip
         elif cfg.geometry_prior != "none":
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
         self.color_grid = None

@@ -27,6 +27,11 @@ PRIOR_SLOPE = 300.0
 TRUNCATION = 0.25
 
 
+#: Distances are exact (to a dense surface sample) up to this far from the surface (m); beyond
+#: it they come from a sparse sample of SPARSE_SAMPLES points (error: a few mm).
+NEAR_BAND = 0.03
+SPARSE_SAMPLES = 40_000
+
 #: Beyond this distance (m) from the face the expression shift of the prior fades to zero.
 EXPRESSION_REACH = 0.05
 
@@ -54,7 +59,12 @@ class BodySDFPrior(nn.Module):
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000,
                  support: float | None = None, expression_basis: np.ndarray | None = None,
-                 expression_box=None):  # fmt: skip
+                 expression_box=None, surfaces: list | None = None):  # fmt: skip
+        """``vertices`` (V, 3), ``faces`` (F, 3): the surface whose signed distance the grids
+        hold (and whose normals the expression shifts follow).  ``surfaces``: instead, several
+        closed meshes [(vertices, faces)] (the ``scans`` prior's carried scans) whose signed
+        distances are combined by their per-voxel median — a majority vote on inside, robust
+        to a frame whose carried scan put geometry where the others do not."""
         super().__init__()
         self.support = support
         self.expressions = None
@@ -64,8 +74,14 @@ class BodySDFPrior(nn.Module):
             shifts = expression_shifts(vertices, faces, expression_basis, pts)
             self.shifts = nn.Parameter(torch.from_numpy(shifts), requires_grad=False)
         self.grids = VoxelGrids(boxes)
-        spec = np.ascontiguousarray(vertices, np.float32).tobytes()
+        if surfaces is None:  # the key of a single surface is that of its vertices alone
+            spec = np.ascontiguousarray(vertices, np.float32).tobytes()
+        else:
+            spec = b"median" + b"".join(np.ascontiguousarray(v, np.float32).tobytes()
+                                        + np.ascontiguousarray(f, np.int64).tobytes()
+                                        for v, f in surfaces)  # fmt: skip
         spec += repr([tuple(b[2]) for b in boxes]).encode() + f"trunc{TRUNCATION}".encode()
+        spec += f"near{NEAR_BAND}/{SPARSE_SAMPLES}".encode()
         key = hashlib.sha1(spec).hexdigest()[:16]
         cache = cache_dir() / "prior" / f"{key}.pt"
         if cache.exists():
@@ -75,25 +91,37 @@ class BodySDFPrior(nn.Module):
                 return
             except Exception:
                 pass  # rebuild a corrupt cache entry
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
-        surface = np.concatenate([mesh.sample(samples, seed=0), vertices])
-        tree = cKDTree(surface)
-        # winding numbers, not ray parity: a displaced (clothed) body may overlap itself
-        winding = WindingNumber(vertices, faces)
-        values = []
-        for k in range(len(boxes)):
-            pts = self.grids.centers(k).cpu().numpy()
-            dist, _ = tree.query(pts, distance_upper_bound=TRUNCATION)
-            dist = np.minimum(dist, TRUNCATION)  # truncated: far points are simply "outside"
-            inside = winding(pts) >= 1
-            values.append(
-                torch.from_numpy(np.where(inside, -dist, dist).astype(np.float32))[:, None]
-            )
+        per_surface = [self._signed_distances(v, f, samples)
+                       for v, f in (surfaces or [(vertices, faces)])]  # fmt: skip
+        values = [torch.from_numpy(np.median(np.stack(d), 0).astype(np.float32))[:, None]
+                  for d in zip(*per_surface, strict=True)]  # fmt: skip
         self.sdf = nn.ParameterList([nn.Parameter(v, requires_grad=False) for v in values])
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(f".{os.getpid()}.tmp")
         torch.save(values, tmp)
         tmp.replace(cache)
+
+    def _signed_distances(self, vertices: np.ndarray, faces: np.ndarray,
+                          samples: int) -> list[np.ndarray]:  # fmt: skip
+        """Truncated signed distance to one closed mesh at every grid's voxel centres."""
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        dense = np.concatenate([mesh.sample(samples, seed=0), vertices])
+        tree = cKDTree(dense)
+        # far from the surface a sparse sample is accurate enough (its spacing, a few mm, is
+        # small against the distance) and a dense tree's bounded search is what costs: exact
+        # within NEAR_BAND, sparse beyond (5× faster on a clothed body's grids)
+        sparse = cKDTree(dense[:: max(len(dense) // SPARSE_SAMPLES, 1)])
+        # winding numbers, not ray parity: a displaced (clothed) body may overlap itself
+        winding = WindingNumber(vertices, faces)
+        out = []
+        for k in range(len(self.grids.res)):
+            pts = self.grids.centers(k).cpu().numpy()
+            dist, _ = tree.query(pts, distance_upper_bound=NEAR_BAND, workers=-1)
+            far = ~np.isfinite(dist)
+            dist[far] = sparse.query(pts[far], distance_upper_bound=TRUNCATION, workers=-1)[0]
+            dist = np.minimum(dist, TRUNCATION)  # truncated: far points are simply "outside"
+            out.append(np.where(winding(pts) >= 1, -dist, dist))
+        return out
 
     def distance(self, xc: Tensor) -> Tensor:
         """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…).

@@ -131,6 +131,9 @@ class TrainConfig:
     prior_fit_every: int = 4
     """With the ``displaced`` geometry prior: every n-th train frame fits its clothing offsets
     (the SMPLX+D fit, before the first step; ~1 s a frame)."""
+    prior_scan_frames: int = 6
+    """With the ``scans`` geometry prior: train scans (evenly spread over the split) carried
+    into the canonical pose and median-combined (~1 s a frame)."""
     prior_max_spread: float = 0.01
     """Displaced prior: a vertex whose offsets vary across the frames by more than this (RMS,
     m) keeps less of its mean offset, none from twice this — the garments that move with the

@@ -106,3 +106,46 @@ def smooth_on_mesh(values: np.ndarray, faces: np.ndarray, iterations: int) -> np
             total[:, c] += np.bincount(edges[:, 0], out[edges[:, 1], c], minlength=n)
         out = total / degree[:, None]
     return out.astype(values.dtype)
+
+
+def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
+                    split: str = "train") -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+    """``frames`` train scans, evenly spread over the split, carried into the canonical pose:
+    [(vertices (N, 3), faces (F, 3))], the ``scans`` geometry prior's surfaces.
+
+    Each scan vertex follows its nearest posed registration vertex i: its offset from v_i is
+    rotated back to rest space with the vertex's blended rotation (as the offsets above) and
+    then forward with that vertex's canonical rotation, x_c = c_i + R_c,i R_i⁻¹ (x − v_i).
+    That is the training's registration start (the nearest posed body vertex's inverse
+    transform), so the prior starts where the correspondence search does.  Unlike offsets,
+    this keeps geometry that is no displacement of a body vertex — a skirt that bridges the
+    legs stays one surface, stretched across the star pose's open legs.  The mesh keeps its
+    connectivity, so a carried scan may overlap itself (the prior's winding numbers allow it).
+    """
+    takes = subject.all_takes(split)
+    pairs = [(t, f) for t in takes for f in range(len(t.frames))]
+    if not pairs:
+        raise ValueError(f"canonical_scans: the {split} split has no frames")
+    pick = np.unique(np.linspace(0, len(pairs) - 1, min(frames, len(pairs))).round().astype(int))
+    with torch.no_grad():
+        cano = body(body.canonical_params())
+        cano_v = cano.vertices[0].double()
+        cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
+    out = []
+    params_of = {}
+    for k in pick:
+        take, i = pairs[k]
+        if take.name not in params_of:
+            params_of = {take.name: read_take_params(take, body)}  # one take's params at a time
+        params = params_of[take.name]
+        with torch.no_grad():
+            posed = body(params[i : i + 1])
+            v = posed.vertices[0].double()
+            rot = vertex_rotations(body, posed.rest_transforms)[0].double()
+        scan = read_scan_pkl(take.mesh_file(take.frames[i]))
+        x = torch.from_numpy(np.asarray(scan.vertices, np.float64))
+        nearest = torch.from_numpy(cKDTree(v.numpy()).query(x.numpy())[1])
+        rest = torch.linalg.solve(rot[nearest], (x - v[nearest])[..., None])
+        xc = cano_v[nearest] + (cano_rot[nearest] @ rest)[..., 0]
+        out.append((xc.numpy().astype(np.float32), np.asarray(scan.faces, np.int64)))
+    return out

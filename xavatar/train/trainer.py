@@ -62,6 +62,7 @@ from xavatar.train.data import (
 )
 from xavatar.train.displacements import (
     canonical_displaced_vertices,
+    canonical_scans,
     fit_displacements,
     smooth_on_mesh,
 )
@@ -361,11 +362,14 @@ class Trainer:
     def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
         """The canonical clothed surface of the ``displaced`` geometry prior, fitted to the
         train scans (None for other priors, and when resuming: the checkpoint holds it)."""
-        if self.config.model.geometry_prior != "displaced" or self.resumed:
+        if self.config.model.geometry_prior not in ("displaced", "scans") or self.resumed:
             return None
         if self.mode != "scan":
-            raise XAvatarError("the displaced geometry prior needs scans (--mode scan); "
-                               "use --model.geometry-prior body in RGB-D mode")  # fmt: skip
+            raise XAvatarError(f"the {self.config.model.geometry_prior} geometry prior needs "
+                               "scans (--mode scan); use --model.geometry-prior body in RGB-D "
+                               "mode")  # fmt: skip
+        if self.config.model.geometry_prior == "scans":
+            return None  # its surfaces: _prior_surfaces
         start = time.perf_counter()
         fit = fit_displacements(subject, body, every=self.cfg.prior_fit_every)
         tau = self.cfg.prior_max_spread
@@ -379,11 +383,23 @@ class Trainer:
                  time.perf_counter() - start)  # fmt: skip
         return canonical_displaced_vertices(body, offsets)
 
+    def _prior_surfaces(self, body: BodyModel, subject: Subject) -> list | None:
+        """The ``scans`` geometry prior's carried train scans (None for the other priors and
+        when resuming)."""
+        if self.config.model.geometry_prior != "scans" or self.resumed:
+            return None
+        start = time.perf_counter()
+        surfaces = canonical_scans(subject, body, self.cfg.prior_scan_frames)
+        log.info("scans prior: %d train scans carried into the canonical pose (%.1f s)",
+                 len(surfaces), time.perf_counter() - start)  # fmt: skip
+        return surfaces
+
     def setup(self, body: BodyModel, subject: Subject) -> None:
         seed = self.record.seed
         torch.manual_seed(seed)  # network initialisation is part of the seeded run
         self.body, self.subject = body, subject
-        self.avatar = XAvatar(self.config.model, body, self._prior_vertices(body, subject))
+        self.avatar = XAvatar(self.config.model, body, self._prior_vertices(body, subject),
+                              self._prior_surfaces(body, subject))
         torch.manual_seed(seed + self.rank)
         self.rng = np.random.default_rng(seed + self.rank)
         self.val_rng = np.random.default_rng(1234)
