@@ -38,16 +38,53 @@ def test_short_training_lowers_loss_and_improves_held_out_accuracy(tiny_subject,
     assert model.step == 60 and record.body.name == "anny" and record.method == "xavatar"
 
 
-def test_displaced_prior_starts_from_the_clothed_body(tiny_subject, tmp_path):
-    """The quick preset's prior is the body plus the clothing offsets fitted to the train
-    scans: at step 0 its held-out occupancy accuracy beats the naked body's."""
+def test_clothed_priors_start_from_the_clothed_body(tiny_subject, tmp_path):
+    """The displaced prior (the body plus the clothing offsets fitted to the train scans) and
+    the scans prior (the quick preset's: train scans carried into the canonical pose): at
+    step 0 their held-out occupancy accuracy beats the naked body's."""
     start = {}
-    for prior in ("body", "displaced"):
+    for prior in ("body", "displaced", "scans"):
         out = tmp_path / prior
         XAVATAR.fit(tiny_subject, out, small_config(train__steps=1, train__val_every=100,
                                                     model__geometry_prior=prior))  # fmt: skip
         start[prior] = float(_rows(out / "val.csv")[0]["occupancy_accuracy"])
     assert start["displaced"] > start["body"] + 0.02, start
+    assert start["scans"] > start["body"] + 0.02, start
+
+
+def test_searched_scan_carry_skins_back_onto_the_scans(tiny_subject, tmp_path, monkeypatch):
+    """``prior_carry = "search"`` with a diffused skinning start: the prior's carried scan
+    vertices are roots of the initialised deformer — forward-skinned with the frame's bones
+    they land back on the scan's vertices (to the search's tolerance), which the
+    nearest-vertex carry does not do where the diffused weights differ from the body's."""
+    from xavatar.train.displacements import spread_frames
+    from xavatar.train.trainer import Trainer
+
+    seen = {}
+    search = Trainer._search_prior_surfaces
+
+    def spy(self):
+        seen["nearest"] = self.prior_surfaces
+        search(self)
+        seen["trainer"] = self
+
+    monkeypatch.setattr(Trainer, "_search_prior_surfaces", spy)
+    cfg = small_config(train__steps=0, train__val_every=100, train__prior_carry="search",
+                       train__prior_scan_frames=2, train__skinning_diffusion=100)  # fmt: skip
+    XAVATAR.fit(tiny_subject, tmp_path / "run", cfg)
+    t = seen["trainer"]
+    frames = {(f.take, f.frame): f for f in t.frames}
+    picks = spread_frames(t.subject, 2)
+    gaps = {"searched": [], "nearest": []}
+    for (take, i), (xc, _), (x0, _) in zip(picks, t.prior_surfaces, seen["nearest"], strict=True):
+        f = frames[(take.name, take.frames[i])]
+        for name, x in (("searched", xc), ("nearest", x0)):
+            with torch.no_grad():
+                xd = t.avatar.deformer.forward_skinning(torch.from_numpy(x)[None], f.tfs[None])
+            gaps[name].append((xd[0] - torch.from_numpy(f.scan.vertices).float()).norm(dim=-1))
+    searched, nearest = torch.cat(gaps["searched"]), torch.cat(gaps["nearest"])
+    assert searched.quantile(0.98) < 1e-4, searched.quantile(0.98)
+    assert nearest.max() > 10 * searched.quantile(0.98)
 
 
 def test_level_loss_pulls_the_surface_onto_the_scan(tiny_subject, tmp_path):

@@ -57,6 +57,19 @@ def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
     return boxes
 
 
+def build_prior(cfg: ModelConfig, body: BodyModel, vertices: np.ndarray | None = None,
+                surfaces: list | None = None) -> BodySDFPrior:  # fmt: skip
+    """The geometry prior of ``cfg`` over the canonical surface ``vertices`` (V, 3) of the body
+    mesh (default: the naked body) or the median of ``surfaces`` [(vertices, faces)]."""
+    boxes = _part_boxes(body, cfg, prior=True)
+    basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
+    if vertices is None:
+        vertices = body.canonical_vertices.detach().cpu().numpy()
+    return BodySDFPrior(np.asarray(vertices, np.float32), body.faces.cpu().numpy(), boxes,
+                        support=cfg.support_distance, expression_basis=basis,
+                        expression_box=boxes[-1], surfaces=surfaces)  # fmt: skip
+
+
 class XAvatar(nn.Module):
     """Geometry field f_occ(x_c, θ_b, ψ), texture field f_rgb(x_c, n_d, F, θ_b, ψ), deformer.
 
@@ -97,15 +110,7 @@ class XAvatar(nn.Module):
             # a residual on top of the body: default init, zero bias (a ±1 logit ≈ ±3 mm start)
             with torch.no_grad():
                 self.shape_net.layers[-1].bias.zero_()
-            faces = body.faces.cpu().numpy()
-            boxes = _part_boxes(body, cfg, prior=True)
-            basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
-            if prior_vertices is None:
-                prior_vertices = body.canonical_vertices.detach().cpu().numpy()
-            self.prior = BodySDFPrior(np.asarray(prior_vertices, np.float32), faces,
-                                      boxes, support=cfg.support_distance,
-                                      expression_basis=basis, expression_box=boxes[-1],
-                                      surfaces=prior_surfaces)  # fmt: skip
+            self.prior = build_prior(cfg, body, prior_vertices, prior_surfaces)
         elif cfg.geometry_prior != "none":
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}")
         self.color_grid = None

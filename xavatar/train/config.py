@@ -134,6 +134,10 @@ class TrainConfig:
     prior_scan_frames: int = 6
     """With the ``scans`` geometry prior: train scans (evenly spread over the split) carried
     into the canonical pose and median-combined (~1 s a frame)."""
+    prior_carry: Literal["nearest", "search"] = "nearest"
+    """How the ``scans`` prior carries a scan vertex into the canonical pose: along its nearest
+    posed body vertex ("nearest"), or from there onto the root of the initialised deformer's
+    correspondence search ("search": consistent with a diffused skinning start)."""
     prior_max_spread: float = 0.01
     """Displaced prior: a vertex whose offsets vary across the frames by more than this (RMS,
     m) keeps less of its mean offset, none from twice this — the garments that move with the

@@ -108,6 +108,15 @@ def smooth_on_mesh(values: np.ndarray, faces: np.ndarray, iterations: int) -> np
     return out.astype(values.dtype)
 
 
+def spread_frames(subject: Subject, frames: int, split: str = "train") -> list[tuple]:
+    """``frames`` (take, index in take.frames) pairs evenly spread over a split's frames."""
+    pairs = [(t, f) for t in subject.all_takes(split) for f in range(len(t.frames))]
+    if not pairs:
+        raise ValueError(f"the {split} split has no frames")
+    pick = np.unique(np.linspace(0, len(pairs) - 1, min(frames, len(pairs))).round().astype(int))
+    return [pairs[k] for k in pick]
+
+
 def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
                     split: str = "train") -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """``frames`` train scans, evenly spread over the split, carried into the canonical pose:
@@ -122,19 +131,13 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
     legs stays one surface, stretched across the star pose's open legs.  The mesh keeps its
     connectivity, so a carried scan may overlap itself (the prior's winding numbers allow it).
     """
-    takes = subject.all_takes(split)
-    pairs = [(t, f) for t in takes for f in range(len(t.frames))]
-    if not pairs:
-        raise ValueError(f"canonical_scans: the {split} split has no frames")
-    pick = np.unique(np.linspace(0, len(pairs) - 1, min(frames, len(pairs))).round().astype(int))
     with torch.no_grad():
         cano = body(body.canonical_params())
         cano_v = cano.vertices[0].double()
         cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
     out = []
     params_of = {}
-    for k in pick:
-        take, i = pairs[k]
+    for take, i in spread_frames(subject, frames, split):
         if take.name not in params_of:
             params_of = {take.name: read_take_params(take, body)}  # one take's params at a time
         params = params_of[take.name]

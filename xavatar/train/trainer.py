@@ -35,7 +35,7 @@ from xavatar.body.parts import PartLabel
 from xavatar.data.subject_body import open_subject_body
 from xavatar.data.xhumans import Subject
 from xavatar.errors import XAvatarError
-from xavatar.model.avatar import XAvatar, sdf_from_score
+from xavatar.model.avatar import XAvatar, build_prior, sdf_from_score
 from xavatar.model.skinning import VoxelSkinningField
 from xavatar.progress import Progress
 from xavatar.run import (
@@ -65,6 +65,7 @@ from xavatar.train.displacements import (
     canonical_scans,
     fit_displacements,
     smooth_on_mesh,
+    spread_frames,
 )
 from xavatar.train.init import initialise
 from xavatar.train.poses import REFINED_DIR, PoseOffsets, write_refined_params
@@ -394,12 +395,35 @@ class Trainer:
                  len(surfaces), time.perf_counter() - start)  # fmt: skip
         return surfaces
 
+    def _search_prior_surfaces(self) -> None:
+        """``prior_carry = "search"``: move the scans prior's carried vertices onto the roots of
+        the initialised deformer (its correspondence search from the nearest-vertex carry, so
+        that the prior's surface forward-skins back onto the scan with the field the training
+        starts from, diffused weights included) and rebuild the prior.  Vertices whose search
+        does not converge keep the nearest-vertex carry."""
+        start = time.perf_counter()
+        by_key = {(f.take, f.frame): f for f in self.frames}
+        refined, kept = [], []
+        picks = spread_frames(self.subject, self.cfg.prior_scan_frames)
+        for (take, i), (xc0, faces) in zip(picks, self.prior_surfaces, strict=True):
+            f = by_key[(take.name, take.frames[i])]
+            xd = torch.from_numpy(np.asarray(f.scan.vertices, np.float32))[None]
+            x0 = torch.from_numpy(xc0)
+            xc, ok, _ = self.avatar.deformer.search_from(xd, f.tfs[None], x0[None, :, None])
+            refined.append((torch.where(ok[0], xc[0, :, 0], x0).numpy(), faces))
+            kept.append(float(ok.float().mean()))
+        self.prior_surfaces = refined
+        self.avatar.prior = build_prior(self.config.model, self.body, surfaces=refined)
+        log.info("scans prior: carried vertices searched (%.0f %% converged; %.1f s)",
+                 100 * float(np.mean(kept)), time.perf_counter() - start)  # fmt: skip
+
     def setup(self, body: BodyModel, subject: Subject) -> None:
         seed = self.record.seed
         torch.manual_seed(seed)  # network initialisation is part of the seeded run
         self.body, self.subject = body, subject
+        self.prior_surfaces = self._prior_surfaces(body, subject)
         self.avatar = XAvatar(self.config.model, body, self._prior_vertices(body, subject),
-                              self._prior_surfaces(body, subject))
+                              self.prior_surfaces)  # fmt: skip
         torch.manual_seed(seed + self.rank)
         self.rng = np.random.default_rng(seed + self.rank)
         self.val_rng = np.random.default_rng(1234)
@@ -422,6 +446,8 @@ class Trainer:
                 "cached" if self.init_info["cached"] else "pre-trained",
                 self.init_info["seconds"],
             )
+            if self.prior_surfaces is not None and self.cfg.prior_carry == "search":
+                self._search_prior_surfaces()
             if self.is_main:
                 self.out.mkdir(parents=True, exist_ok=True)
                 write_run_record(self.out, self.record)
