@@ -160,10 +160,13 @@ def test_resume_restores_the_offsets_exactly(noisy_subject, tmp_path):
 @pytest.mark.slow
 def test_noisy_poses_move_toward_the_truth(noisy_subject, tmp_path):
     """With 3° noise per joint axis, a few steps of joint optimisation bring the posed joints
-    closer to the true ones (true_params/ of the synthetic take)."""
+    closer to the true ones (true_params/ of the synthetic take).  On the displaced prior: the
+    quick preset's scans prior is carried into the canonical pose along the *noisy*
+    registrations, so its fingers hold the noise too (measured with it: hand joints 80.7 →
+    65.3 mm, 0.81×; docs/model-and-training.md)."""
     out = tmp_path / "run"
     config = small_config(train__steps=8, train__optimize_poses=True, train__pose_lr=5e-3,
-                          train__warmup_steps=0)  # fmt: skip
+                          train__warmup_steps=0, model__geometry_prior="displaced")  # fmt: skip
     XAVATAR.fit(noisy_subject, out, config)
     subject = Subject.open(noisy_subject)
     body = open_subject_body(subject, None, None)
