@@ -136,11 +136,10 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
         cano_v = cano.vertices[0].double()
         cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
     out = []
-    params_of = {}
+    current, params = None, None
     for take, i in spread_frames(subject, frames, split):
-        if take.name not in params_of:
-            params_of = {take.name: read_take_params(take, body)}  # one take's params at a time
-        params = params_of[take.name]
+        if take is not current:  # the picks come take by take: read each take's params once
+            current, params = take, read_take_params(take, body)
         with torch.no_grad():
             posed = body(params[i : i + 1])
             v = posed.vertices[0].double()

@@ -360,17 +360,19 @@ class Trainer:
         self.poses: PoseOffsets | None = None
 
     # ---- setup ---------------------------------------------------------------------------
-    def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
-        """The canonical clothed surface of the ``displaced`` geometry prior, fitted to the
-        train scans (None for other priors, and when resuming: the checkpoint holds it)."""
-        if self.config.model.geometry_prior not in ("displaced", "scans") or self.resumed:
-            return None
+    def _require_scans(self) -> None:
+        """The clothed geometry priors are fitted to scans, which RGB-D mode does not have."""
         if self.mode != "scan":
             raise XAvatarError(f"the {self.config.model.geometry_prior} geometry prior needs "
                                "scans (--mode scan); use --model.geometry-prior body in RGB-D "
                                "mode")  # fmt: skip
-        if self.config.model.geometry_prior == "scans":
-            return None  # its surfaces: _prior_surfaces
+
+    def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
+        """The canonical clothed surface of the ``displaced`` geometry prior, fitted to the
+        train scans (None for other priors, and when resuming: the checkpoint holds it)."""
+        if self.config.model.geometry_prior != "displaced" or self.resumed:
+            return None
+        self._require_scans()
         start = time.perf_counter()
         fit = fit_displacements(subject, body, every=self.cfg.prior_fit_every)
         tau = self.cfg.prior_max_spread
@@ -389,6 +391,7 @@ class Trainer:
         when resuming)."""
         if self.config.model.geometry_prior != "scans" or self.resumed:
             return None
+        self._require_scans()
         start = time.perf_counter()
         surfaces = canonical_scans(subject, body, self.cfg.prior_scan_frames)
         log.info("scans prior: %d train scans carried into the canonical pose (%.1f s)",
