@@ -147,3 +147,44 @@ def test_several_surfaces_combine_by_their_median_distance():
         assert np.abs(got - true).max() < 0.008, np.abs(got - true).max()
         assert np.median(np.abs(got - true)) < 0.002
         assert ((got < 0) == (true < 0))[np.abs(true) > 0.01].all()
+
+
+def test_oriented_cloud_gives_the_signed_distance_of_its_surface():
+    """The ``clouds`` prior's grids hold Hoppe's signed distance of an oriented cloud: on a
+    sphere (12 cm) sampled as two noisy layers 4 mm apart (two carried depth frames that do
+    not quite agree) with a cap missing (a side no view saw), the zero level is the middle
+    sphere, distances are those of the nearer layer, and the sign is right everywhere off
+    the surface, under the gap too."""
+    from xavatar.model.prior import BodySDFPrior
+
+    rng = np.random.default_rng(1)
+    n = rng.normal(size=(30_000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = n[n[:, 1] < 0.9]  # the cap above y = 0.9 r is not observed
+    radius = np.where(np.arange(len(n)) % 2, 0.118, 0.122) + rng.normal(0, 0.001, len(n))
+    points = n * radius[:, None]
+    normals = n + rng.normal(0, 0.05, n.shape)  # PCA normals are a few degrees off
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    box = [(torch.tensor([-0.3, -0.3, -0.3]), torch.tensor([0.3, 0.3, 0.3]), (40, 40, 40))]
+    sphere = trimesh.creation.icosphere(3, 0.12)
+    prior = BodySDFPrior(sphere.vertices, sphere.faces, box, cloud=(points, normals))
+    # the zero crossing along 300 rays through the observed part
+    d = rng.normal(size=(300, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 1] < 0.8]
+    r = np.linspace(0.09, 0.15, 121)
+    with torch.no_grad():
+        along = prior.distance(torch.from_numpy(d[:, None] * r[:, None]).float()).numpy()
+    crossing = r[np.argmax(along > 0, axis=1)]
+    assert np.median(np.abs(crossing - 0.12)) < 0.0015, np.median(np.abs(crossing - 0.12))
+    x = rng.normal(size=(2000, 3))
+    x = x / np.linalg.norm(x, axis=1, keepdims=True) * rng.uniform(0.02, 0.28, (2000, 1))
+    with torch.no_grad():
+        got = prior.distance(torch.from_numpy(x).float()).numpy()
+    true = np.linalg.norm(x, axis=1) - 0.12
+    # the nearer layer (2 mm) plus its noise: measured 2–3.5 mm
+    assert np.median(np.abs(got - true)) < 0.005, np.median(np.abs(got - true))
+    assert ((got < 0) == (true < 0))[np.abs(true) > 0.01].all()
+    under_gap = x[:, 1] > 0.95 * np.linalg.norm(x, axis=1)
+    assert under_gap.sum() > 10
+    assert ((got < 0) == (true < 0))[under_gap & (np.abs(true) > 0.02)].all()

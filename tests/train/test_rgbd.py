@@ -195,3 +195,32 @@ def test_cloud_frames_refuse_far_clouds(tiny_subject, anny_body):
     with pytest.raises(DataError, match="within"):
         load_cloud_frames(subject, "test", open_subject_body(subject, None, None),
                           max_distance=1e-6)  # fmt: skip
+
+
+def test_clouds_prior_lies_on_the_carried_scans(cloud_frames, tiny_subject):
+    """The ``clouds`` prior (RGB-D's ``scans`` prior): the train frames' single-view depth
+    clouds, carried into the canonical pose and fused, give a signed distance whose zero
+    level lies on the scans carried the same way (which RGB-D training never reads) —
+    clothes included, where the naked body's prior is centimetres off."""
+    import torch
+
+    from xavatar.model.avatar import build_prior
+    from xavatar.train.displacements import canonical_clouds, canonical_scans
+
+    subject = Subject.open(tiny_subject)
+    body = open_subject_body(subject, None, None)
+    model = get_method("xavatar").config("quick", "rgbd").model
+    assert model.geometry_prior == "clouds"
+    hands = (int(PartLabel.LEFT_HAND), int(PartLabel.RIGHT_HAND))
+    points, normals = canonical_clouds(cloud_frames, body, 12, hands)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+    clouds, naked = build_prior(model, body, cloud=(points, normals)), build_prior(model, body)
+    on_clouds, on_body = [], []
+    for vertices, _ in canonical_scans(subject, body, 4):
+        x = torch.from_numpy(vertices)
+        with torch.no_grad():
+            on_clouds.append(clouds.distance(x).abs().numpy())
+            on_body.append(naked.distance(x).abs().numpy())
+    on_clouds, on_body = np.concatenate(on_clouds), np.concatenate(on_body)
+    assert np.median(on_clouds) < 0.004, np.median(on_clouds)
+    assert np.mean(on_clouds) < 0.6 * np.mean(on_body), (np.mean(on_clouds), np.mean(on_body))

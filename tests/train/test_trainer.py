@@ -393,6 +393,24 @@ def test_lr_decay_is_a_cosine_from_the_warm_up_to_the_final_factor():
     assert all(lr_decay(s, 30, 201, 1.0) == 1.0 for s in (0, 100, 200))  # constant
 
 
+def test_texture_lr_scale_zero_freezes_only_the_texture_field(tiny_subject, tmp_path):
+    """``texture_lr_scale`` puts the colour network and feature grid in their own Adam group:
+    at 0 they stay as initialised while the geometry learns (colours on from step 0)."""
+    weights = {}
+    for steps in (1, 3):
+        out = tmp_path / f"run_{steps}"
+        XAVATAR.fit(tiny_subject, out, small_config(train__steps=steps, train__val_every=steps,
+                                                    train__rgb_start=0,
+                                                    train__texture_lr_scale=0.0))  # fmt: skip
+        avatar = load_run(out)[0].avatar
+        texture = [*avatar.color_net.parameters(), *avatar.color_grid.parameters()]
+        weights[steps] = ([p.detach().clone() for p in texture],
+                          [p.detach().clone() for p in avatar.shape_net.parameters()])  # fmt: skip
+    (tex1, shape1), (tex3, shape3) = weights[1], weights[3]
+    assert all(torch.equal(a, b) for a, b in zip(tex1, tex3, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(shape1, shape3, strict=True))
+
+
 def test_part_skinning_lr_scale_moves_only_the_body_grid_at_zero(tiny_subject, tmp_path):
     """``part_skinning_lr_scale`` 0 freezes the voxel field's hand and head grids (the body
     grid and the networks keep learning); 1 trains them all."""

@@ -53,7 +53,11 @@ QUICK = NeuralConfig(
         # ~150 steps until the correspondence search fails there (TrainConfig)
         part_skinning_lr_scale=0.2,
         grad_clip=1.0,
-        lr=2e-3,
+        # geometry and skinning at 1e-3: at 2e-3 the skirt flaps after ~400 steps (quick
+        # demo subject: All CD 5.4 mm at 135 steps, 12.4 at 400); the texture keeps 2e-3,
+        # it starts late and has few steps (at 1e-3 too: PSNR 19.0 → 18.1 dB at 135 steps)
+        lr=1e-3,
+        texture_lr_scale=2.0,
         warmup_steps=30,
         init_steps=0,
         log_every=10,
@@ -79,9 +83,10 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     # registration starts (issue 12), the texture feature grid, the expression prior, the
     # colour-sample count, the skinning total variation (issue 11) and the part grids'
     # slower skinning rate stay as they were in RGB-D mode until they are measured there
-    # the displaced and scans priors are fitted to scans, which RGB-D mode does not have
-    prior = cfg.model.geometry_prior
-    prior = "body" if prior in ("displaced", "scans") else prior
+    # the displaced and scans priors are fitted to scans, which RGB-D mode does not have:
+    # the scans prior's RGB-D twin carries the depth clouds instead
+    prior = {"displaced": "body", "scans": "clouds"}.get(cfg.model.geometry_prior,
+                                                         cfg.model.geometry_prior)  # fmt: skip
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
                         prior_expressions=False, geometry_prior=prior)  # fmt: skip
     cfg.train = replace(
@@ -89,7 +94,7 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
         color_registration_starts=False, level_points=0,  # its L1 on the SDF is the same idea
-        lambda_tv=0.0, part_skinning_lr_scale=1.0,
+        lambda_tv=0.0, part_skinning_lr_scale=1.0, texture_lr_scale=1.0,
         color_points=color_points or base.train.color_points,
         rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip
@@ -101,7 +106,7 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
 #: addition, see TrainConfig.free_points).
 RGBD_PAPER = rgbd_config(PAPER, lr=1e-4, points_per_frame=12_000, frames_per_batch=1,
                          eikonal_points=6000)  # fmt: skip
-RGBD_QUICK = rgbd_config(QUICK, lr=QUICK.train.lr, points_per_frame=1000, frames_per_batch=2,
+RGBD_QUICK = rgbd_config(QUICK, lr=2e-3, points_per_frame=1000, frames_per_batch=2,
                          eikonal_points=1000, free_points=500, color_points=300,
                          rgb_start=150)  # fmt: skip
 

@@ -38,7 +38,7 @@ def sdf_from_score(score: Tensor) -> Tensor:
 
 
 #: Geometry priors: the MLP is a residual on a precomputed signed distance (model/prior.py).
-PRIORS = ("body", "displaced", "scans")
+PRIORS = ("body", "displaced", "scans", "clouds")
 
 
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
@@ -58,16 +58,18 @@ def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
 
 
 def build_prior(cfg: ModelConfig, body: BodyModel, vertices: np.ndarray | None = None,
-                surfaces: list | None = None) -> BodySDFPrior:  # fmt: skip
+                surfaces: list | None = None,
+                cloud: tuple[np.ndarray, np.ndarray] | None = None) -> BodySDFPrior:  # fmt: skip
     """The geometry prior of ``cfg`` over the canonical surface ``vertices`` (V, 3) of the body
-    mesh (default: the naked body) or the median of ``surfaces`` [(vertices, faces)]."""
+    mesh (default: the naked body), the median of ``surfaces`` [(vertices, faces)], or an
+    oriented ``cloud`` (points (P, 3), normals (P, 3))."""
     boxes = _part_boxes(body, cfg, prior=True)
     basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
     if vertices is None:
         vertices = body.canonical_vertices.detach().cpu().numpy()
     return BodySDFPrior(np.asarray(vertices, np.float32), body.faces.cpu().numpy(), boxes,
                         support=cfg.support_distance, expression_basis=basis,
-                        expression_box=boxes[-1], surfaces=surfaces)  # fmt: skip
+                        expression_box=boxes[-1], surfaces=surfaces, cloud=cloud)  # fmt: skip
 
 
 class XAvatar(nn.Module):

@@ -42,6 +42,11 @@ class TrainConfig:
     points whose correspondence search fails 0.06 / 0.12 % → 1.0 / 2.1 %, Hands CD 1.1 →
     2.4 mm; at 0.2: 0.04 / 0.08 %, 1.25 mm), while the body grid needs its rate for loose
     clothing (docs/evaluation.md, "Why longer training hurt the hands")."""
+    texture_lr_scale: float = 1.0
+    """Learning rate of the texture field (colour network and colour feature grid) as a
+    multiple of ``lr`` (1: one rate for all, as X-Avatar).  Lets the quick preset slow
+    geometry and skinning down for long runs without slowing the colours, which start late
+    and have few steps to learn (docs/evaluation.md, ablation rows lr1_135 / lr1_400)."""
     grad_clip: float = 0.1
     """Gradient-norm clipping (0: off)."""
     warmup_steps: int = 0
@@ -134,6 +139,10 @@ class TrainConfig:
     prior_scan_frames: int = 6
     """With the ``scans`` geometry prior: train scans (evenly spread over the split) carried
     into the canonical pose and median-combined (~1 s a frame)."""
+    prior_cloud_frames: int = 12
+    """With the ``clouds`` geometry prior (RGB-D): train frames whose depth clouds (evenly
+    spread over the split) are carried into the canonical pose and fused; each shows one
+    side of the person, so more than the scans prior's."""
     prior_carry: Literal["nearest", "search"] = "nearest"
     """How the ``scans`` prior carries a scan vertex into the canonical pose: along its nearest
     posed body vertex ("nearest"), or from there onto the root of the initialised deformer's

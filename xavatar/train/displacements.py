@@ -151,3 +151,48 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
         xc = cano_v[nearest] + (cano_rot[nearest] @ rest)[..., 0]
         out.append((xc.numpy().astype(np.float32), np.asarray(scan.faces, np.int64)))
     return out
+
+
+def canonical_clouds(
+    frames: list, body: BodyModel, count: int = 12, hand_labels: tuple[int, ...] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``clouds`` geometry prior's oriented points: the depth clouds of ``count`` RGB-D
+    train frames (:class:`xavatar.train.data.CloudFrame`, translation-free), evenly spread
+    over ``frames``, carried into the canonical pose as :func:`canonical_scans` carries scan
+    vertices (along each point's nearest posed registration vertex; normals rotate with it)
+    and fused → points (P, 3), unit normals (P, 3).
+
+    One view per frame sees one side of the person; a take that turns in front of the camera
+    shows every side over its frames, so the fused cloud covers what a scan would.  Hand
+    points (part labels in ``hand_labels``) are replaced by the canonical body's hand
+    vertices: the depth is a few pixels wide there, and the training's hand samples are the
+    registration's vertices too."""
+    if not frames:
+        raise ValueError("no frames to carry")
+    with torch.no_grad():
+        cano = body(body.canonical_params())
+        cano_v = cano.vertices[0].double()
+        cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
+    points, normals = [], []
+    for k in pick:
+        f = frames[k]
+        keep = ~np.isin(f.labels, hand_labels or ())
+        with torch.no_grad():
+            rot = vertex_rotations(body, body(f.params).rest_transforms)[0].double()
+        v = torch.from_numpy(np.asarray(f.registration.vertices, np.float64))
+        nearest = torch.from_numpy(f.nearest_vertex[keep])
+        x = torch.from_numpy(f.points[keep].astype(np.float64))
+        n = torch.from_numpy(f.normals[keep].astype(np.float64))
+        carry = cano_rot[nearest] @ torch.linalg.inv(rot[nearest])
+        points.append((cano_v[nearest] + (carry @ (x - v[nearest])[..., None])[..., 0]).numpy())
+        normals.append((carry @ n[..., None])[..., 0].numpy())
+    if hand_labels is not None:  # the canonical body's own hands
+        labels = body.part_labels.numpy()
+        hands = np.isin(labels, hand_labels)
+        mesh = trimesh.Trimesh(cano_v.numpy(), body.faces.numpy(), process=False)
+        points.append(cano_v.numpy()[hands])
+        normals.append(np.asarray(mesh.vertex_normals)[hands])
+    p, n = np.concatenate(points), np.concatenate(normals)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+    return p.astype(np.float32), n.astype(np.float32)

@@ -61,6 +61,7 @@ from xavatar.train.data import (
     sample_cloud_batch,
 )
 from xavatar.train.displacements import (
+    canonical_clouds,
     canonical_displaced_vertices,
     canonical_scans,
     fit_displacements,
@@ -398,6 +399,23 @@ class Trainer:
                  len(surfaces), time.perf_counter() - start)  # fmt: skip
         return surfaces
 
+    def _build_cloud_prior(self) -> None:
+        """The ``clouds`` geometry prior (RGB-D): the loaded train frames' depth clouds carried
+        into the canonical pose and fused, replacing the naked-body prior the avatar was built
+        with (when resuming, the checkpoint holds it)."""
+        if self.config.model.geometry_prior != "clouds" or self.resumed:
+            return
+        if self.mode != "rgbd":
+            raise XAvatarError("the clouds geometry prior needs depth clouds (--mode rgbd); "
+                               "use --model.geometry-prior scans in scan mode")  # fmt: skip
+        start = time.perf_counter()
+        hands = (int(PartLabel.LEFT_HAND), int(PartLabel.RIGHT_HAND))
+        cloud = canonical_clouds(self.frames, self.body, self.cfg.prior_cloud_frames, hands)
+        self.avatar.prior = build_prior(self.config.model, self.body, cloud=cloud)
+        log.info("clouds prior: %d depth clouds carried into the canonical pose, %d points "
+                 "(%.1f s)", min(self.cfg.prior_cloud_frames, len(self.frames)), len(cloud[0]),
+                 time.perf_counter() - start)  # fmt: skip
+
     def _search_prior_surfaces(self) -> None:
         """``prior_carry = "search"``: move the scans prior's carried vertices onto the roots of
         the initialised deformer (its correspondence search from the nearest-vertex carry, so
@@ -433,6 +451,7 @@ class Trainer:
         log.info("loading the train frames of %s (%s)", subject.root, self.mode)
         self.frames = self._load(subject, body, "train")
         self.val_frames = self._load(subject, body, "test", 4) if "test" in subject.takes else []
+        self._build_cloud_prior()
         rig = make_rig(body, self.cfg.rig)
         if self.cfg.optimize_poses:
             # offsets live with the body model (on the CPU): the bone transforms are computed
@@ -468,11 +487,18 @@ class Trainer:
         slow = []  # the voxel field's part grids (box 0 is the whole body), at their own rate
         if self.cfg.part_skinning_lr_scale != 1.0 and isinstance(skinning, VoxelSkinningField):
             slow = list(skinning.logits)[1:]
-        slow_ids = {id(q) for q in slow}
-        groups = [{"params": [q for q in self.avatar.parameters() if id(q) not in slow_ids],
+        texture = []  # the texture field, at its own rate
+        if self.cfg.texture_lr_scale != 1.0:
+            texture = list(self.avatar.color_net.parameters())
+            if self.avatar.color_grid is not None:
+                texture += list(self.avatar.color_grid.parameters())
+        own_rate = {id(q) for q in slow + texture}
+        groups = [{"params": [q for q in self.avatar.parameters() if id(q) not in own_rate],
                    "lr": self.cfg.lr}]  # fmt: skip
         if slow:
             groups.append({"params": slow, "lr": self.cfg.lr * self.cfg.part_skinning_lr_scale})
+        if texture:
+            groups.append({"params": texture, "lr": self.cfg.lr * self.cfg.texture_lr_scale})
         self.network_groups = len(groups)
         if self.poses is not None:  # a last group: the pose offsets, at their own rate
             groups.append({"params": list(self.poses.parameters()), "lr": self.cfg.pose_lr})
