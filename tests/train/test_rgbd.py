@@ -180,6 +180,10 @@ def test_rgbd_input_errors(tiny_subject, minimal_subject, tmp_path, capsys):
         (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "d"), "--mode", "rgbd",
           "--train.cloud-max-distance", "0.00001"],
          "within 1e-05 m of the registration"),  # fmt: skip
+        (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "f"), "--mode", "rgbd",
+          "--model.geometry-prior", "scans"], "the scans geometry prior needs --mode scan"),
+        (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "g"),
+          "--model.geometry-prior", "clouds"], "the clouds geometry prior needs --mode rgbd"),
     ]
     for args, needle in cases:
         assert main(args) == 2, args

@@ -737,6 +737,13 @@ def fit_neural(
             f"--mode {mode} trains the {MODE_GEOMETRY[mode]} geometry, but the config has "
             f"--model.geometry {config.model.geometry} (leave it out: --mode picks the preset)"
         )
+    if not resume and config is not None:
+        prior = config.model.geometry_prior  # the clothed priors read their mode's input
+        needs = {"displaced": "scan", "scans": "scan", "clouds": "rgbd"}.get(prior, mode)
+        if needs != mode:
+            raise XAvatarError(f"the {prior} geometry prior needs --mode {needs}; with --mode "
+                               f"{mode} use --model.geometry-prior "
+                               f"{'clouds' if mode == 'rgbd' else 'scans'} or body")  # fmt: skip
     check_device(device)
     out = Path(out)
     rank = int(os.environ.get("RANK", "0"))
