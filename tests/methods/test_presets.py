@@ -49,9 +49,9 @@ def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
     for preset in ("quick", "paper"):
         scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
         # the texture feature grid stays off in RGB-D mode until it is measured there; the
-        # displaced and scans priors need scans: RGB-D's are the body's and the depth clouds'
+        # displaced and scans priors need scans: RGB-D's are the body's and the fused depth
         prior = scan["model"]["geometry_prior"]
-        prior = {"displaced": "body", "scans": "clouds"}.get(prior, prior)
+        prior = {"displaced": "body", "scans": "depth"}.get(prior, prior)
         assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0,
                                  "prior_expressions": False, "geometry_prior": prior}  # fmt: skip
         assert rgbd["train"]["lambda_tv"] == 0

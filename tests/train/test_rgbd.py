@@ -183,7 +183,7 @@ def test_rgbd_input_errors(tiny_subject, minimal_subject, tmp_path, capsys):
         (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "f"), "--mode", "rgbd",
           "--model.geometry-prior", "scans"], "the scans geometry prior needs --mode scan"),
         (["train", "--data", str(tiny_subject), "--out", str(tmp_path / "g"),
-          "--model.geometry-prior", "clouds"], "the clouds geometry prior needs --mode rgbd"),
+          "--model.geometry-prior", "depth"], "the depth geometry prior needs --mode rgbd"),
     ]
     for args, needle in cases:
         assert main(args) == 2, args
@@ -201,30 +201,35 @@ def test_cloud_frames_refuse_far_clouds(tiny_subject, anny_body):
                           max_distance=1e-6)  # fmt: skip
 
 
-def test_clouds_prior_lies_on_the_carried_scans(cloud_frames, tiny_subject):
-    """The ``clouds`` prior (RGB-D's ``scans`` prior): the train frames' single-view depth
-    clouds, carried into the canonical pose and fused, give a signed distance whose zero
-    level lies on the scans carried the same way (which RGB-D training never reads) —
-    clothes included, where the naked body's prior is centimetres off."""
+def test_depth_prior_lies_on_the_carried_scans(tiny_subject):
+    """The ``depth`` prior (RGB-D's ``scans`` prior): train depth images fused in the canonical
+    pose give a signed distance whose zero level lies on the train scans carried there
+    (which RGB-D training never reads) — clothes included, where the naked body's prior is
+    off; the hands are the body's own."""
     import torch
 
     from xavatar.model.avatar import build_prior
-    from xavatar.train.displacements import canonical_clouds, canonical_scans
+    from xavatar.train.displacements import canonical_scans, fused_depth_surface
 
     subject = Subject.open(tiny_subject)
     body = open_subject_body(subject, None, None)
     model = get_method("xavatar").config("quick", "rgbd").model
-    assert model.geometry_prior == "clouds"
+    assert model.geometry_prior == "depth"
     hands = (int(PartLabel.LEFT_HAND), int(PartLabel.RIGHT_HAND))
-    points, normals = canonical_clouds(cloud_frames, body, 12, hands)
-    assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
-    clouds, naked = build_prior(model, body, cloud=(points, normals)), build_prior(model, body)
-    on_clouds, on_body = [], []
+    surface = fused_depth_surface(subject, body, 12, hands)
+    fused, naked = build_prior(model, body, surfaces=[surface]), build_prior(model, body)
+    on_fused, on_body = [], []
     for vertices, _ in canonical_scans(subject, body, 4):
         x = torch.from_numpy(vertices)
         with torch.no_grad():
-            on_clouds.append(clouds.distance(x).abs().numpy())
+            on_fused.append(fused.distance(x).abs().numpy())
             on_body.append(naked.distance(x).abs().numpy())
-    on_clouds, on_body = np.concatenate(on_clouds), np.concatenate(on_body)
-    assert np.median(on_clouds) < 0.004, np.median(on_clouds)
-    assert np.mean(on_clouds) < 0.6 * np.mean(on_body), (np.mean(on_clouds), np.mean(on_body))
+    on_fused, on_body = np.concatenate(on_fused), np.concatenate(on_body)
+    assert np.median(on_fused) < 0.004, np.median(on_fused)
+    assert np.mean(on_fused) < 0.7 * np.mean(on_body), (np.mean(on_fused), np.mean(on_body))
+    hand = torch.from_numpy(body.canonical_vertices.numpy()[np.isin(body.part_labels.numpy(),
+                                                                     hands)])  # fmt: skip
+    with torch.no_grad():
+        diff = (fused.distance(hand) - naked.distance(hand)).abs().numpy()
+    # the voxels of the hand grids are the body's; at the wrist they blend with the arm's
+    assert np.median(diff) == 0 and np.percentile(diff, 90) < 1e-3, np.percentile(diff, 90)

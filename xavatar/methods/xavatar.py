@@ -80,12 +80,13 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     occupancy, min-pooling, L1 on the observed points' SDF + eikonal (λ 0.5), normal loss
     λ 0.1, no bone occupancy loss; on-surface samples only."""
     cfg = copy_config(base)
-    # registration starts (issue 12), the texture feature grid, the expression prior, the
-    # colour-sample count, the skinning total variation (issue 11) and the part grids'
-    # slower skinning rate stay as they were in RGB-D mode until they are measured there
+    # registration starts (issue 12), the texture feature grid, the expression prior and the
+    # colour-sample count stay as they were in RGB-D mode until they are measured there; the
+    # skinning total variation with the part grids' slower rate (issue 11) was measured on
+    # the quick RGB-D demo's subject and bought nothing (All CD 8.85 → 8.81 mm), so it is off
     # the displaced and scans priors are fitted to scans, which RGB-D mode does not have:
-    # the scans prior's RGB-D twin carries the depth clouds instead
-    prior = {"displaced": "body", "scans": "clouds"}.get(cfg.model.geometry_prior,
+    # the scans prior's RGB-D twin fuses the train depth images instead
+    prior = {"displaced": "body", "scans": "depth"}.get(cfg.model.geometry_prior,
                                                          cfg.model.geometry_prior)  # fmt: skip
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
                         prior_expressions=False, geometry_prior=prior)  # fmt: skip
@@ -94,7 +95,7 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
         eikonal_points=eikonal_points, free_points=free_points, registration_starts=False,
         color_registration_starts=False, level_points=0,  # its L1 on the SDF is the same idea
-        lambda_tv=0.0, part_skinning_lr_scale=1.0, texture_lr_scale=1.0,
+        lambda_tv=0.0, part_skinning_lr_scale=1.0,
         color_points=color_points or base.train.color_points,
         rgb_start=rgb_start or base.train.rgb_start,
     )  # fmt: skip
@@ -106,7 +107,7 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
 #: addition, see TrainConfig.free_points).
 RGBD_PAPER = rgbd_config(PAPER, lr=1e-4, points_per_frame=12_000, frames_per_batch=1,
                          eikonal_points=6000)  # fmt: skip
-RGBD_QUICK = rgbd_config(QUICK, lr=2e-3, points_per_frame=1000, frames_per_batch=2,
+RGBD_QUICK = rgbd_config(QUICK, lr=QUICK.train.lr, points_per_frame=1000, frames_per_batch=2,
                          eikonal_points=1000, free_points=500, color_points=300,
                          rgb_start=150)  # fmt: skip
 

@@ -38,7 +38,7 @@ def sdf_from_score(score: Tensor) -> Tensor:
 
 
 #: Geometry priors: the MLP is a residual on a precomputed signed distance (model/prior.py).
-PRIORS = ("body", "displaced", "scans", "clouds")
+PRIORS = ("body", "displaced", "scans", "depth")
 
 
 def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
@@ -58,18 +58,18 @@ def _part_boxes(body: BodyModel, cfg: ModelConfig, prior: bool = False):
 
 
 def build_prior(cfg: ModelConfig, body: BodyModel, vertices: np.ndarray | None = None,
-                surfaces: list | None = None,
-                cloud: tuple[np.ndarray, np.ndarray] | None = None) -> BodySDFPrior:  # fmt: skip
+                surfaces: list | None = None) -> BodySDFPrior:  # fmt: skip
     """The geometry prior of ``cfg`` over the canonical surface ``vertices`` (V, 3) of the body
-    mesh (default: the naked body), the median of ``surfaces`` [(vertices, faces)], or an
-    oriented ``cloud`` (points (P, 3), normals (P, 3))."""
+    mesh (default: the naked body) or the median of ``surfaces`` [(vertices, faces)] (with
+    the ``depth`` prior joined with the naked body's)."""
     boxes = _part_boxes(body, cfg, prior=True)
     basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
     if vertices is None:
         vertices = body.canonical_vertices.detach().cpu().numpy()
     return BodySDFPrior(np.asarray(vertices, np.float32), body.faces.cpu().numpy(), boxes,
                         support=cfg.support_distance, expression_basis=basis,
-                        expression_box=boxes[-1], surfaces=surfaces, cloud=cloud)  # fmt: skip
+                        expression_box=boxes[-1], surfaces=surfaces,
+                        union_body=bool(surfaces) and cfg.geometry_prior == "depth")  # fmt: skip
 
 
 class XAvatar(nn.Module):
@@ -85,7 +85,9 @@ class XAvatar(nn.Module):
         """``prior_vertices`` (V, 3): the canonical surface of the ``displaced`` geometry prior
         (:func:`xavatar.train.displacements.canonical_displaced_vertices`); ``prior_surfaces``
         [(vertices, faces)]: the ``scans`` prior's carried train scans
-        (:func:`xavatar.train.displacements.canonical_scans`), median-combined.  Without
+        (:func:`xavatar.train.displacements.canonical_scans`), median-combined, or the
+        ``depth`` prior's fused surface
+        (:func:`xavatar.train.displacements.fused_depth_surface`).  Without
         either the prior starts from the naked body, as when a checkpoint is about to be
         loaded (its state holds the prior's distances)."""
         super().__init__()

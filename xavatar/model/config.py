@@ -45,7 +45,7 @@ class ModelConfig:
     """Body grid resolution (D=z, H=y, W=x) of the voxel skinning field."""
     voxel_part_res: tuple[int, int, int] = (16, 16, 16)
     """Resolution of each hand / head grid of the voxel skinning field."""
-    geometry_prior: Literal["none", "body", "displaced", "scans", "clouds"] = "none"
+    geometry_prior: Literal["none", "body", "displaced", "scans", "depth"] = "none"
     """"none" (X-Avatar: plain MLP, geometric init), "body" (MLP residual on the naked body's
     SDF) or "displaced" (residual on the SDF of the body plus per-vertex clothing offsets
     fitted to the train scans — SMPLX+D's surface — so that the clothed body, hair included,
@@ -53,9 +53,9 @@ class ModelConfig:
     and expression-dependent change; scan mode only) or "scans" (residual on the median signed
     distance of a few train scans carried into the canonical pose along their nearest body
     vertices: geometry that is no offset of a body vertex, a skirt bridging the legs, is there
-    from step 0 too; scan mode only) or "clouds" (RGB-D mode's "scans": residual on the signed
-    distance of a few train frames' depth clouds, carried the same way and fused; RGB-D mode
-    only)."""
+    from step 0 too; scan mode only) or "depth" (RGB-D mode's "scans": residual on a few
+    train depth images fused in the canonical pose through the registration — median of
+    truncated projective distances, joined with the naked body; RGB-D mode only)."""
     prior_expressions: bool = False
     """With the body prior: move the prior's surface near the face with the frame's
     expression through the body model's own blend shapes (normal component, first order;

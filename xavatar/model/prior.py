@@ -32,9 +32,6 @@ TRUNCATION = 0.25
 NEAR_BAND = 0.03
 SPARSE_SAMPLES = 40_000
 
-#: Oriented cloud points whose planes average into a voxel's signed distance (``cloud``).
-CLOUD_NEIGHBOURS = 8
-
 #: Beyond this distance (m) from the face the expression shift of the prior fades to zero.
 EXPRESSION_REACH = 0.05
 
@@ -63,16 +60,15 @@ class BodySDFPrior(nn.Module):
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000,
                  support: float | None = None, expression_basis: np.ndarray | None = None,
                  expression_box=None, surfaces: list | None = None,
-                 cloud: tuple[np.ndarray, np.ndarray] | None = None):  # fmt: skip
+                 union_body: bool = False):  # fmt: skip
         """``vertices`` (V, 3), ``faces`` (F, 3): the surface whose signed distance the grids
         hold (and whose normals the expression shifts follow).  ``surfaces``: instead, several
         closed meshes [(vertices, faces)] (the ``scans`` prior's carried scans) whose signed
         distances are combined by their per-voxel median — a majority vote on inside, robust
-        to a frame whose carried scan put geometry where the others do not.  ``cloud``:
-        instead, an oriented point cloud (points (P, 3), unit outward normals (P, 3); the
-        ``clouds`` prior's fused depth clouds), whose signed distance is Hoppe et al.'s
-        (SIGGRAPH 1992): the distance to the nearest points, signed and, near them, measured
-        by their tangent planes (:meth:`_oriented_distances`)."""
+        to a frame whose carried scan put geometry where the others do not.  ``union_body``:
+        the median is joined with the ``vertices`` surface (min of the distances: the naked
+        body is inside the clothes) — the ``depth`` prior, whose fused surface leaves the
+        hands to the body (:func:`xavatar.train.displacements.fused_depth_surface`)."""
         super().__init__()
         self.support = support
         self.expressions = None
@@ -82,16 +78,14 @@ class BodySDFPrior(nn.Module):
             shifts = expression_shifts(vertices, faces, expression_basis, pts)
             self.shifts = nn.Parameter(torch.from_numpy(shifts), requires_grad=False)
         self.grids = VoxelGrids(boxes)
-        if cloud is not None:
-            spec = b"cloud" + b"".join(np.ascontiguousarray(a, np.float32).tobytes()
-                                       for a in cloud)  # fmt: skip
-            spec += f"k{CLOUD_NEIGHBOURS}/v2".encode()  # v2: planes capped by their reach
-        elif surfaces is None:  # the key of a single surface is that of its vertices alone
+        if surfaces is None:  # the key of a single surface is that of its vertices alone
             spec = np.ascontiguousarray(vertices, np.float32).tobytes()
         else:
             spec = b"median" + b"".join(np.ascontiguousarray(v, np.float32).tobytes()
                                         + np.ascontiguousarray(f, np.int64).tobytes()
                                         for v, f in surfaces)  # fmt: skip
+        if union_body:
+            spec += b"union" + np.ascontiguousarray(vertices, np.float32).tobytes()
         spec += repr([tuple(b[2]) for b in boxes]).encode() + f"trunc{TRUNCATION}".encode()
         spec += f"near{NEAR_BAND}/{SPARSE_SAMPLES}".encode()
         key = hashlib.sha1(spec).hexdigest()[:16]
@@ -103,13 +97,14 @@ class BodySDFPrior(nn.Module):
                 return
             except Exception:
                 pass  # rebuild a corrupt cache entry
-        if cloud is not None:
-            per_surface = [self._oriented_distances(*cloud)]
-        else:
-            per_surface = [self._signed_distances(v, f, samples)
-                           for v, f in (surfaces or [(vertices, faces)])]  # fmt: skip
-        values = [torch.from_numpy(np.median(np.stack(d), 0).astype(np.float32))[:, None]
-                  for d in zip(*per_surface, strict=True)]  # fmt: skip
+        per_surface = [self._signed_distances(v, f, samples)
+                       for v, f in (surfaces or [(vertices, faces)])]  # fmt: skip
+        combined = [np.median(np.stack(d), 0) for d in zip(*per_surface, strict=True)]
+        if union_body:
+            combined = [np.minimum(c, b) for c, b in
+                        zip(combined, self._signed_distances(vertices, faces, samples),
+                            strict=True)]  # fmt: skip
+        values = [torch.from_numpy(c.astype(np.float32))[:, None] for c in combined]
         self.sdf = nn.ParameterList([nn.Parameter(v, requires_grad=False) for v in values])
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(f".{os.getpid()}.tmp")
@@ -136,43 +131,6 @@ class BodySDFPrior(nn.Module):
             dist[far] = sparse.query(pts[far], distance_upper_bound=TRUNCATION, workers=-1)[0]
             dist = np.minimum(dist, TRUNCATION)  # truncated: far points are simply "outside"
             out.append(np.where(winding(pts) >= 1, -dist, dist))
-        return out
-
-    def _oriented_distances(self, points: np.ndarray, normals: np.ndarray) -> list[np.ndarray]:
-        """Truncated signed distance to an oriented point cloud at every grid's voxel centres.
-
-        Within NEAR_BAND of the cloud: the mean over the CLOUD_NEIGHBOURS nearest points of
-        n_i · (x − p_i) (their tangent planes: a noisy, multi-layered fused cloud averages to
-        its middle), its magnitude capped by the nearest point's distance.  Beyond: that
-        distance, with the sign of the mean plane of the nearest points of a sparse sample.
-        Regions the cloud does not reach take the sign of their nearest observed surface."""
-        points = np.asarray(points, np.float64)
-        normals = np.asarray(normals, np.float64)
-        tree = cKDTree(points)
-        step = max(len(points) // SPARSE_SAMPLES, 1)
-        sparse_p, sparse_n = points[::step], normals[::step]
-        sparse = cKDTree(sparse_p)
-        k = min(CLOUD_NEIGHBOURS, len(points))
-        out = []
-        for g in range(len(self.grids.res)):
-            pts = self.grids.centers(g).cpu().numpy().astype(np.float64)
-            dist, idx = tree.query(pts, k=k, distance_upper_bound=NEAR_BAND, workers=-1)
-            dist, idx = dist.reshape(len(pts), k), idx.reshape(len(pts), k)
-            valid = np.isfinite(dist)
-            safe = np.where(valid, idx, 0)
-            planes = np.einsum("pkc,pkc->pk", normals[safe], pts[:, None] - points[safe])
-            plane = (planes * valid).sum(1) / valid.sum(1).clip(1)
-            # capped by the farthest neighbour's distance: a plane never reads farther than
-            # the points it comes from (the nearest one alone would bias a layered cloud)
-            reach = np.where(valid, dist, 0).max(1)
-            value = np.sign(plane) * np.minimum(np.abs(plane), reach)
-            far = ~valid[:, 0]
-            kf = min(4, len(sparse_p))
-            fd, fi = sparse.query(pts[far], k=kf, workers=-1)
-            fd, fi = fd.reshape(-1, kf), fi.reshape(-1, kf)
-            side = np.einsum("pkc,pkc->p", sparse_n[fi], pts[far][:, None] - sparse_p[fi])
-            value[far] = np.where(side < 0, -1.0, 1.0) * fd[:, 0]
-            out.append(np.clip(value, -TRUNCATION, TRUNCATION).astype(np.float32))
         return out
 
     def distance(self, xc: Tensor) -> Tensor:

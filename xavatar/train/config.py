@@ -139,10 +139,10 @@ class TrainConfig:
     prior_scan_frames: int = 6
     """With the ``scans`` geometry prior: train scans (evenly spread over the split) carried
     into the canonical pose and median-combined (~1 s a frame)."""
-    prior_cloud_frames: int = 12
-    """With the ``clouds`` geometry prior (RGB-D): train frames whose depth clouds (evenly
-    spread over the split) are carried into the canonical pose and fused; each shows one
-    side of the person, so more than the scans prior's."""
+    prior_depth_frames: int = 12
+    """With the ``depth`` geometry prior (RGB-D): train depth images (evenly spread over the
+    split) fused in the canonical pose; each shows one side of the person, so more than the
+    scans prior's scans."""
     prior_carry: Literal["nearest", "search"] = "nearest"
     """How the ``scans`` prior carries a scan vertex into the canonical pose: along its nearest
     posed body vertex ("nearest"), or from there onto the root of the initialised deformer's

@@ -153,46 +153,89 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
     return out
 
 
-def canonical_clouds(
-    frames: list, body: BodyModel, count: int = 12, hand_labels: tuple[int, ...] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``clouds`` geometry prior's oriented points: the depth clouds of ``count`` RGB-D
-    train frames (:class:`xavatar.train.data.CloudFrame`, translation-free), evenly spread
-    over ``frames``, carried into the canonical pose as :func:`canonical_scans` carries scan
-    vertices (along each point's nearest posed registration vertex; normals rotate with it)
-    and fused → points (P, 3), unit normals (P, 3).
+#: Truncation (m) of the ``depth`` prior's fused projective distances.
+DEPTH_TRUNCATION = 0.03
+#: Invalid depth pixels at least this far (pixels) from a valid one are background (free
+#: space); nearer ones are holes in the person's depth and say nothing.
+BACKGROUND_MARGIN_PX = 4
+#: Cell (m) of the regular canonical grid on which the ``depth`` prior fuses the depth.
+FUSION_CELL = 0.01
 
-    One view per frame sees one side of the person; a take that turns in front of the camera
-    shows every side over its frames, so the fused cloud covers what a scan would.  Hand
-    points (part labels in ``hand_labels``) are replaced by the canonical body's hand
-    vertices: the depth is a few pixels wide there, and the training's hand samples are the
-    registration's vertices too."""
-    if not frames:
-        raise ValueError("no frames to carry")
+
+def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
+                        hand_labels: tuple[int, ...] = (), truncation: float = DEPTH_TRUNCATION,
+                        cell: float = FUSION_CELL) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The ``depth`` geometry prior's surface (RGB-D): ``frames`` train depth images, evenly
+    spread over the split, fused in the canonical pose → a closed mesh (vertices (N, 3),
+    faces (F, 3)), the clothed person without hands (the prior joins it with the naked body).
+
+    Volumetric fusion (Curless & Levoy 1996) through the registration, on a regular grid of
+    ``cell`` over the canonical body: each cell centre x goes forward into a frame along its
+    nearest canonical body vertex i (the inverse of :func:`canonical_scans`' carry,
+    x_p = v_i + R_i R_c,i⁻¹ (x − c_i)) and is projected into that frame's depth image.  It
+    votes there with the projective distance D − z, truncated to ±``truncation``, where it
+    lies in front of or near the observed surface, and with +``truncation`` (empty) where it
+    falls on background; farther behind the surface it does not vote (a point behind the
+    front of the body may be outside its back: counting it as inside inflates every limb).
+    A cell's value is the **median** vote — a majority on inside, as the scans prior's
+    median: a frame whose carry put the skirt elsewhere does not enter.  A cell without
+    votes is inside when it lies in an enclosed interior, a hole of its horizontal slice's
+    inside mask (the skirt's interior, behind the cloth in every view, is a hole in its
+    ring; the space under a foot or behind the back is not), else empty.  Cells whose
+    nearest body vertex is a hand's (``hand_labels``) are empty: the depth is a few pixels
+    wide there, and the training's hand samples are the registration's vertices too.  The
+    surface is the fused values' zero level (marching cubes); the prior measures true
+    distances to it (a projective distance is flat inside and no SDF for the eikonal term)."""
+    from scipy.ndimage import binary_fill_holes, distance_transform_edt
+    from skimage.measure import marching_cubes
+
+    from xavatar.data.xhumans import rgbd_view
+    from xavatar.render.backproject import valid_depth
+
     with torch.no_grad():
         cano = body(body.canonical_params())
-        cano_v = cano.vertices[0].double()
+        cano_v = cano.vertices[0].double().numpy()
         cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
-    pick = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
-    points, normals = [], []
-    for k in pick:
-        f = frames[k]
-        keep = ~np.isin(f.labels, hand_labels or ())
+    lo, hi = cano_v.min(0) - 0.1, cano_v.max(0) + 0.1
+    axes = [np.arange(lo[c], hi[c], cell) for c in range(3)]
+    shape = tuple(len(a) for a in axes)
+    cells = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    nearest = cKDTree(cano_v).query(cells, workers=-1)[1]
+    votes = np.full((len(spread_frames(subject, frames)), len(cells)), np.nan, np.float32)
+    current, params = None, None
+    for k, (take, i) in enumerate(spread_frames(subject, frames)):
+        if take is not current:
+            current, params = take, read_take_params(take, body)
         with torch.no_grad():
-            rot = vertex_rotations(body, body(f.params).rest_transforms)[0].double()
-        v = torch.from_numpy(np.asarray(f.registration.vertices, np.float64))
-        nearest = torch.from_numpy(f.nearest_vertex[keep])
-        x = torch.from_numpy(f.points[keep].astype(np.float64))
-        n = torch.from_numpy(f.normals[keep].astype(np.float64))
-        carry = cano_rot[nearest] @ torch.linalg.inv(rot[nearest])
-        points.append((cano_v[nearest] + (carry @ (x - v[nearest])[..., None])[..., 0]).numpy())
-        normals.append((carry @ n[..., None])[..., 0].numpy())
-    if hand_labels is not None:  # the canonical body's own hands
-        labels = body.part_labels.numpy()
-        hands = np.isin(labels, hand_labels)
-        mesh = trimesh.Trimesh(cano_v.numpy(), body.faces.numpy(), process=False)
-        points.append(cano_v.numpy()[hands])
-        normals.append(np.asarray(mesh.vertex_normals)[hands])
-    p, n = np.concatenate(points), np.concatenate(normals)
-    n = n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
-    return p.astype(np.float32), n.astype(np.float32)
+            posed = body(params[i : i + 1])
+            rot = vertex_rotations(body, posed.rest_transforms)[0].double()
+        depth, camera = rgbd_view(take, take.frames[i])
+        valid = valid_depth(depth)
+        background = distance_transform_edt(~valid) >= BACKGROUND_MARGIN_PX
+        depth = np.where(valid, depth, 0.0)
+        carry = (rot @ torch.linalg.inv(cano_rot)).numpy()  # (V, 3, 3) canonical → posed
+        v = posed.vertices[0].double().numpy()
+        for chunk in np.array_split(np.arange(len(cells)), max(len(cells) // 500_000, 1)):
+            n = nearest[chunk]
+            xp = v[n] + np.einsum("nij,nj->ni", carry[n], cells[chunk] - cano_v[n])
+            uv, z = camera.project(xp)
+            px, py = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+            seen = (px >= 0) & (py >= 0) & (px < camera.width) & (py < camera.height) & (z > 0)
+            px, py = np.where(seen, px, 0), np.where(seen, py, 0)
+            d = depth[py, px] - z
+            near = seen & (depth[py, px] > 0) & (d >= -truncation)
+            votes[k, chunk[near]] = np.minimum(d[near], truncation)
+            votes[k, chunk[seen & background[py, px]]] = truncation
+    voted = np.isfinite(votes).any(0)
+    fused = np.full(len(cells), np.nan, np.float32)
+    fused[voted] = np.nanmedian(votes[:, voted], axis=0)
+    del votes
+    inside = (fused < 0).reshape(shape)
+    # y is up in the canonical pose: enclosed interiors are holes of horizontal slices
+    enclosed = np.stack([binary_fill_holes(inside[:, j]) for j in range(shape[1])], 1)
+    fused[~voted] = np.where(enclosed.reshape(-1)[~voted], -truncation, truncation)
+    fused[np.isin(body.part_labels.numpy()[nearest], hand_labels)] = truncation
+    grid = fused.reshape(shape)
+    grid[[0, -1]], grid[:, [0, -1]], grid[:, :, [0, -1]] = truncation, truncation, truncation
+    verts, faces, _, _ = marching_cubes(grid, 0.0, spacing=(cell,) * 3)
+    return (verts + lo).astype(np.float32), faces.astype(np.int64)  # outward (values rise)

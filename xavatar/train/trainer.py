@@ -61,10 +61,10 @@ from xavatar.train.data import (
     sample_cloud_batch,
 )
 from xavatar.train.displacements import (
-    canonical_clouds,
     canonical_displaced_vertices,
     canonical_scans,
     fit_displacements,
+    fused_depth_surface,
     smooth_on_mesh,
     spread_frames,
 )
@@ -388,33 +388,24 @@ class Trainer:
         return canonical_displaced_vertices(body, offsets)
 
     def _prior_surfaces(self, body: BodyModel, subject: Subject) -> list | None:
-        """The ``scans`` geometry prior's carried train scans (None for the other priors and
-        when resuming)."""
-        if self.config.model.geometry_prior != "scans" or self.resumed:
+        """The ``scans`` geometry prior's carried train scans, or the ``depth`` prior's fused
+        train depth images (None for the other priors and when resuming)."""
+        prior = self.config.model.geometry_prior
+        if prior not in ("scans", "depth") or self.resumed:
             return None
-        self._require_scans()
         start = time.perf_counter()
+        if prior == "depth":
+            hands = (int(PartLabel.LEFT_HAND), int(PartLabel.RIGHT_HAND))
+            surface = fused_depth_surface(subject, body, self.cfg.prior_depth_frames, hands)
+            log.info("depth prior: %d train depth images fused in the canonical pose, %d "
+                     "vertices (%.1f s)", self.cfg.prior_depth_frames, len(surface[0]),
+                     time.perf_counter() - start)  # fmt: skip
+            return [surface]
+        self._require_scans()
         surfaces = canonical_scans(subject, body, self.cfg.prior_scan_frames)
         log.info("scans prior: %d train scans carried into the canonical pose (%.1f s)",
                  len(surfaces), time.perf_counter() - start)  # fmt: skip
         return surfaces
-
-    def _build_cloud_prior(self) -> None:
-        """The ``clouds`` geometry prior (RGB-D): the loaded train frames' depth clouds carried
-        into the canonical pose and fused, replacing the naked-body prior the avatar was built
-        with (when resuming, the checkpoint holds it)."""
-        if self.config.model.geometry_prior != "clouds" or self.resumed:
-            return
-        if self.mode != "rgbd":
-            raise XAvatarError("the clouds geometry prior needs depth clouds (--mode rgbd); "
-                               "use --model.geometry-prior scans in scan mode")  # fmt: skip
-        start = time.perf_counter()
-        hands = (int(PartLabel.LEFT_HAND), int(PartLabel.RIGHT_HAND))
-        cloud = canonical_clouds(self.frames, self.body, self.cfg.prior_cloud_frames, hands)
-        self.avatar.prior = build_prior(self.config.model, self.body, cloud=cloud)
-        log.info("clouds prior: %d depth clouds carried into the canonical pose, %d points "
-                 "(%.1f s)", min(self.cfg.prior_cloud_frames, len(self.frames)), len(cloud[0]),
-                 time.perf_counter() - start)  # fmt: skip
 
     def _search_prior_surfaces(self) -> None:
         """``prior_carry = "search"``: move the scans prior's carried vertices onto the roots of
@@ -451,7 +442,6 @@ class Trainer:
         log.info("loading the train frames of %s (%s)", subject.root, self.mode)
         self.frames = self._load(subject, body, "train")
         self.val_frames = self._load(subject, body, "test", 4) if "test" in subject.takes else []
-        self._build_cloud_prior()
         rig = make_rig(body, self.cfg.rig)
         if self.cfg.optimize_poses:
             # offsets live with the body model (on the CPU): the bone transforms are computed
@@ -468,7 +458,8 @@ class Trainer:
                 "cached" if self.init_info["cached"] else "pre-trained",
                 self.init_info["seconds"],
             )
-            if self.prior_surfaces is not None and self.cfg.prior_carry == "search":
+            scans = self.prior_surfaces is not None and self.config.model.geometry_prior == "scans"
+            if scans and self.cfg.prior_carry == "search":
                 self._search_prior_surfaces()
             if self.is_main:
                 self.out.mkdir(parents=True, exist_ok=True)
@@ -739,11 +730,11 @@ def fit_neural(
         )
     if not resume and config is not None:
         prior = config.model.geometry_prior  # the clothed priors read their mode's input
-        needs = {"displaced": "scan", "scans": "scan", "clouds": "rgbd"}.get(prior, mode)
+        needs = {"displaced": "scan", "scans": "scan", "depth": "rgbd"}.get(prior, mode)
         if needs != mode:
             raise XAvatarError(f"the {prior} geometry prior needs --mode {needs}; with --mode "
                                f"{mode} use --model.geometry-prior "
-                               f"{'clouds' if mode == 'rgbd' else 'scans'} or body")  # fmt: skip
+                               f"{'depth' if mode == 'rgbd' else 'scans'} or body")  # fmt: skip
     check_device(device)
     out = Path(out)
     rank = int(os.environ.get("RANK", "0"))
