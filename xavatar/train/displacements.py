@@ -7,6 +7,10 @@ Fitting: per training frame every posed registration vertex is matched to its cl
 the scan surface; the offset is rotated back to rest space with the vertex's blended rotation
 and averaged over frames (offsets longer than ``max_offset`` — a vertex whose closest scan
 point belongs to another limb — are left out of that frame's mean).
+
+Also the surfaces of the clothed geometry priors that are no offsets of body vertices: train
+scans carried into the canonical pose (``scans``, :func:`canonical_scans`) and train depth
+images fused there (``depth``, RGB-D, :func:`fused_depth_surface`).
 """
 
 from typing import NamedTuple
@@ -19,6 +23,7 @@ from scipy.spatial import cKDTree
 from xavatar.body.base import BodyModel
 from xavatar.data.params import read_take_params
 from xavatar.data.xhumans import Subject, read_scan_pkl
+from xavatar.errors import DataError
 from xavatar.model.displaced import DisplacedBody, vertex_rotations
 from xavatar.progress import Progress
 
@@ -237,5 +242,8 @@ def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
     fused[np.isin(body.part_labels.numpy()[nearest], hand_labels)] = truncation
     grid = fused.reshape(shape)
     grid[[0, -1]], grid[:, [0, -1]], grid[:, :, [0, -1]] = truncation, truncation, truncation
+    if not (grid < 0).any():
+        raise DataError(f"{subject.root}: no train depth image shows a surface where the "
+                        "registrations put the body (are the cameras those of the frames?)")
     verts, faces, _, _ = marching_cubes(grid, 0.0, spacing=(cell,) * 3)
     return (verts + lo).astype(np.float32), faces.astype(np.int64)  # outward (values rise)
