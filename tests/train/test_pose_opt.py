@@ -142,8 +142,9 @@ def test_resume_restores_the_offsets_exactly(noisy_subject, tmp_path):
     ckpt = torch.load(tmp_path / "resumed/checkpoints/last.pt", weights_only=True)
     assert set(ckpt["poses"]) == {f"offsets.{k}" for k in ("body_pose", "left_hand_pose",
                                   "right_hand_pose", "jaw_pose", "expression")}  # fmt: skip
-    # the networks, the hand and head skinning grids (their own rate), the pose offsets
-    assert len(ckpt["optimizer"]["param_groups"]) == 3
+    # the networks, the hand and head skinning grids and the texture field (their own
+    # rates), the pose offsets
+    assert len(ckpt["optimizer"]["param_groups"]) == 4
     XAVATAR.fit(None, tmp_path / "resumed", None, resume=True, max_steps=4)
     straight, resumed = (_rows(tmp_path / n / "log.csv") for n in ("straight", "resumed"))
     for a, b in zip(straight, resumed, strict=True):

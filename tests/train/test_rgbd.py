@@ -134,6 +134,9 @@ def test_short_rgbd_training_lowers_loss_and_held_out_surface_error(tiny_subject
     config = rgbd_config(train__steps=30, train__val_every=30, train__rgb_start=15,
                          train__points_per_frame=400)  # fmt: skip
     config.train.warmup_steps = 3  # the quick preset's 30-step warm-up would span the run
+    # the training from a start that has something to learn (the depth prior's start is
+    # already within ~2 mm: test_depth_prior_lies_on_the_carried_scans), at a rate for 30 steps
+    config.model.geometry_prior, config.train.lr = "body", 2e-3
     s = XAVATAR.fit(tiny_subject, out, config, mode="rgbd")
     rows = _rows(out / "log.csv")
     sdf = [float(r["sdf"]) for r in rows]

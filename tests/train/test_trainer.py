@@ -93,6 +93,7 @@ def test_level_loss_pulls_the_surface_onto_the_scan(tiny_subject, tmp_path):
     out = tmp_path / "level"
     XAVATAR.fit(tiny_subject, out, small_config(train__steps=30, train__val_every=100,
                                                 train__level_points=60, train__warmup_steps=3,
+                                                train__lr=2e-3,  # 30 steps: a faster rate
                                                 model__geometry_prior="body"))  # fmt: skip
     level = [float(r["level"]) for r in _rows(out / "log.csv")]
     assert all(np.isfinite(level)) and np.mean(level[-6:]) < 0.7 * np.mean(level[:6]), level
