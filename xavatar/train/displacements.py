@@ -122,6 +122,29 @@ def spread_frames(subject: Subject, frames: int, split: str = "train") -> list[t
     return [pairs[k] for k in pick]
 
 
+def _vertex_frames(subject: Subject, body: BodyModel, frames: int, split: str = "train"):
+    """The canonical body's vertices c (V, 3) and blended rotations R_c (V, 3, 3), float64,
+    and an iterator over ``frames`` picks of :func:`spread_frames`: (take, index in take,
+    posed vertices v (V, 3), their rotations R (V, 3, 3)) — what the priors' carries between
+    the canonical and a posed frame need.  Each take's params are read once."""
+    with torch.no_grad():
+        cano = body(body.canonical_params())
+        cano_v = cano.vertices[0].double()
+        cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
+
+    def posed():
+        current, params = None, None
+        for take, i in spread_frames(subject, frames, split):
+            if take is not current:  # the picks come take by take
+                current, params = take, read_take_params(take, body)
+            with torch.no_grad():
+                out = body(params[i : i + 1])
+                rot = vertex_rotations(body, out.rest_transforms)[0].double()
+            yield take, i, out.vertices[0].double(), rot
+
+    return cano_v, cano_rot, posed()
+
+
 def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
                     split: str = "train") -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """``frames`` train scans, evenly spread over the split, carried into the canonical pose:
@@ -136,19 +159,9 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
     legs stays one surface, stretched across the star pose's open legs.  The mesh keeps its
     connectivity, so a carried scan may overlap itself (the prior's winding numbers allow it).
     """
-    with torch.no_grad():
-        cano = body(body.canonical_params())
-        cano_v = cano.vertices[0].double()
-        cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
+    cano_v, cano_rot, picks = _vertex_frames(subject, body, frames, split)
     out = []
-    current, params = None, None
-    for take, i in spread_frames(subject, frames, split):
-        if take is not current:  # the picks come take by take: read each take's params once
-            current, params = take, read_take_params(take, body)
-        with torch.no_grad():
-            posed = body(params[i : i + 1])
-            v = posed.vertices[0].double()
-            rot = vertex_rotations(body, posed.rest_transforms)[0].double()
+    for take, i, v, rot in picks:
         scan = read_scan_pkl(take.mesh_file(take.frames[i]))
         x = torch.from_numpy(np.asarray(scan.vertices, np.float64))
         nearest = torch.from_numpy(cKDTree(v.numpy()).query(x.numpy())[1])
@@ -197,29 +210,22 @@ def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
     from xavatar.data.xhumans import rgbd_view
     from xavatar.render.backproject import valid_depth
 
-    with torch.no_grad():
-        cano = body(body.canonical_params())
-        cano_v = cano.vertices[0].double().numpy()
-        cano_rot = vertex_rotations(body, cano.rest_transforms)[0].double()
+    cano_v, cano_rot, picks = _vertex_frames(subject, body, frames)
+    cano_v = cano_v.numpy()
+    picks = list(picks)
     lo, hi = cano_v.min(0) - 0.1, cano_v.max(0) + 0.1
     axes = [np.arange(lo[c], hi[c], cell) for c in range(3)]
     shape = tuple(len(a) for a in axes)
     cells = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     nearest = cKDTree(cano_v).query(cells, workers=-1)[1]
-    votes = np.full((len(spread_frames(subject, frames)), len(cells)), np.nan, np.float32)
-    current, params = None, None
-    for k, (take, i) in enumerate(spread_frames(subject, frames)):
-        if take is not current:
-            current, params = take, read_take_params(take, body)
-        with torch.no_grad():
-            posed = body(params[i : i + 1])
-            rot = vertex_rotations(body, posed.rest_transforms)[0].double()
+    votes = np.full((len(picks), len(cells)), np.nan, np.float32)
+    for k, (take, i, v, rot) in enumerate(picks):
         depth, camera = rgbd_view(take, take.frames[i])
         valid = valid_depth(depth)
         background = distance_transform_edt(~valid) >= BACKGROUND_MARGIN_PX
         depth = np.where(valid, depth, 0.0)
         carry = (rot @ torch.linalg.inv(cano_rot)).numpy()  # (V, 3, 3) canonical → posed
-        v = posed.vertices[0].double().numpy()
+        v = v.numpy()
         for chunk in np.array_split(np.arange(len(cells)), max(len(cells) // 500_000, 1)):
             n = nearest[chunk]
             xp = v[n] + np.einsum("nij,nj->ni", carry[n], cells[chunk] - cano_v[n])

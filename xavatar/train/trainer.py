@@ -361,19 +361,11 @@ class Trainer:
         self.poses: PoseOffsets | None = None
 
     # ---- setup ---------------------------------------------------------------------------
-    def _require_scans(self) -> None:
-        """The clothed geometry priors are fitted to scans, which RGB-D mode does not have."""
-        if self.mode != "scan":
-            raise XAvatarError(f"the {self.config.model.geometry_prior} geometry prior needs "
-                               "scans (--mode scan); use --model.geometry-prior body in RGB-D "
-                               "mode")  # fmt: skip
-
     def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
         """The canonical clothed surface of the ``displaced`` geometry prior, fitted to the
         train scans (None for other priors, and when resuming: the checkpoint holds it)."""
         if self.config.model.geometry_prior != "displaced" or self.resumed:
-            return None
-        self._require_scans()
+            return None  # (fit_neural refuses a clothed prior in the wrong mode)
         start = time.perf_counter()
         fit = fit_displacements(subject, body, every=self.cfg.prior_fit_every)
         tau = self.cfg.prior_max_spread
@@ -401,7 +393,6 @@ class Trainer:
                      "vertices (%.1f s)", self.cfg.prior_depth_frames, len(surface[0]),
                      time.perf_counter() - start)  # fmt: skip
             return [surface]
-        self._require_scans()
         surfaces = canonical_scans(subject, body, self.cfg.prior_scan_frames)
         log.info("scans prior: %d train scans carried into the canonical pose (%.1f s)",
                  len(surfaces), time.perf_counter() - start)  # fmt: skip
