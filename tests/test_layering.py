@@ -8,7 +8,7 @@ import xavatar
 
 LAYERS = {  # package → layer; a module may import its own package and lower layers only
     "errors": 0,
-    "validate": 1, "io": 1, "safeload": 1, "progress": 1,
+    "validate": 1, "io": 1, "safeload": 1, "progress": 1, "ops": 1,
     "body": 2,
     "render": 3, "model": 3, "fitting": 3,
     "data": 4, "run": 4,

@@ -92,6 +92,14 @@ def test_expression_prior_follows_the_body_models_expressions(anny_body):
     zero = torch.zeros_like(psi)
     assert torch.equal(prior(out, x, zero), prior(out, x))
     assert (prior(out, x, psi) - prior(out, x)).abs().max() > 0.5  # logits per 300/m
+    # without autograd only the head box's points are looked up: the same shifts as the
+    # differentiable path, on a batch that mixes face points with a foot
+    both = torch.cat([x, far], 1).expand(2, -1, -1)
+    two = torch.cat([psi, 0.5 * psi])
+    with torch.no_grad():
+        fast = prior.expression_shift(both, two)
+    exact = prior.expression_shift(both.clone().requires_grad_(True), two)
+    assert torch.allclose(fast, exact.detach(), atol=1e-7) and fast[:, -1].abs().max() == 0
 
 
 def test_displaced_prior_is_the_clothed_surface(prior, anny_body):

@@ -59,6 +59,7 @@ def posed_mesh(
     dev = avatar.bbox_min.device
     cond, tfs = cond.to(dev), tfs.to(dev)
     features = None  # the texture field's inputs, where tracking already computed them
+    bvh = None  # the tracked surface's posed BVH, refitted frame after frame
     if mode == "track":
         if tracker is None:
             raise ValueError("track mode needs the sequence's SurfaceTracker")
@@ -66,6 +67,8 @@ def posed_mesh(
         features = tracker.features
         v = xc[0].cpu().numpy()
         xd = avatar.deformer.forward_skinning(xc, tfs)[0].cpu().numpy()
+        if interior == "remove":
+            bvh = tracker.posed_bvh(xd)
     elif mode == "fast":
         v, f = canonical_surface(avatar, cond, resolution)
         xc = torch.from_numpy(v)[None].to(dev)
@@ -85,9 +88,14 @@ def posed_mesh(
         xd = v
     else:
         raise ValueError(f"unknown mesh mode {mode!r}; use fast or exact")
+    xd = np.asarray(xd)
+    # the posed mesh's normals serve the interior probes and the texture field's input (the
+    # kept vertices' normals: computed before removal, so the surface they lie on decides)
+    posed_normals = vertex_normals(xd, f) if len(f) else np.zeros_like(xd, np.float32)
     if interior == "remove" and mode != "exact":  # exact mode's grid already is the union
-        xd, f, kept = remove_interior(np.asarray(xd), f)
+        xd, f, kept = remove_interior(xd, f, bvh=bvh, normals=posed_normals)
         if len(kept) < xc.shape[1]:
+            posed_normals = posed_normals[kept]
             index = torch.from_numpy(kept).to(dev)
             xc = xc[:, index]
             if features is not None:
@@ -95,7 +103,7 @@ def posed_mesh(
     colors = np.full((len(xd), 3), 200, np.uint8)
     if len(xd):  # the posed mesh's vertices (after any interior removal)
         if normals == "mesh":
-            n = torch.from_numpy(vertex_normals(np.asarray(xd), f)).float()[None].to(dev)
+            n = torch.from_numpy(posed_normals).float()[None].to(dev)
         rgb = []
         for s in range(0, xc.shape[1], COLOR_CHUNK):
             part = slice(s, s + COLOR_CHUNK)
@@ -161,6 +169,8 @@ class SurfaceTracker:
         self.extractions = 0
         self.stepped = 0  # vertices that took steps in the last tracked frame
         self.newton = 0  # of those, vertices that took gradient steps
+        self._bvh = None  # the posed surface's TriangleBVH (same faces until re-extraction)
+        self._normal_cache: tuple[Tensor, Tensor] | None = None  # (vertices, their normals)
 
     def surface(self, cond: Tensor) -> tuple[Tensor, np.ndarray]:
         """Canonical vertices (1, V, 3) and faces (F, 3) of the iso-surface for cond (1, C)."""
@@ -177,7 +187,22 @@ class SurfaceTracker:
         v, f = canonical_surface(self.avatar, cond, self.resolution)
         self.vertices, self.faces = torch.from_numpy(v)[None].to(self.avatar.bbox_min.device), f
         self.slope, self.features = None, None
+        self._bvh = None
         self.extractions += 1
+
+    def posed_bvh(self, posed: np.ndarray):
+        """A :class:`~xavatar.ops.embree.TriangleBVH` of the tracked surface at its posed
+        vertices (V, 3): built after each extraction, refitted on later frames (the faces stay
+        the same); None where Embree does not load (callers fall back to the numpy path)."""
+        from xavatar.ops import embree
+
+        if not embree.available():
+            return None
+        if self._bvh is None:
+            self._bvh = embree.TriangleBVH(posed, self.faces)
+        else:
+            self._bvh.update(posed)
+        return self._bvh
 
     @torch.no_grad()
     def _secant(self, x: Tensor, cond: Tensor):
@@ -186,8 +211,8 @@ class SurfaceTracker:
         distance |f| / s (m) to the iso-surface (1, V), the slopes s (1, V) and the texture
         features at the returned points."""
         dev = x.device
-        normal = torch.from_numpy(vertex_normals(x[0].cpu().numpy(), self.faces)).to(dev)
-        x = x[0].clone()
+        normal = self._normals(x)
+        given, x = x, x[0].clone()
         score, embedded, feature = self.avatar.occupancy_and_features(x[None], cond)
         score, feature = score[0], feature[0].clone()
         if self.slope is None:  # just extracted: probe every vertex's slope once
@@ -227,7 +252,17 @@ class SurfaceTracker:
         self.newton = newton.numel()
         if newton.numel():
             self._newton(x, newton, cond, distance, slope, feature)
-        return x[None], distance[None], slope[None], (embedded, feature[None])
+        # no vertex stepped: the same tensor back, so that its cached normals stay valid
+        out = x[None] if self.stepped or self.newton else given
+        return out, distance[None], slope[None], (embedded, feature[None])
+
+    def _normals(self, x: Tensor) -> Tensor:
+        """The canonical mesh's vertex normals (V, 3) at x (1, V, 3), recomputed only when x is
+        not the tensor they were last computed for (most frames no vertex moves)."""
+        if self._normal_cache is None or self._normal_cache[0] is not x:
+            n = vertex_normals(x[0].cpu().numpy(), self.faces)
+            self._normal_cache = (x, torch.from_numpy(n).to(x.device))
+        return self._normal_cache[1]
 
     def _gradient(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
         with torch.enable_grad():

@@ -201,16 +201,17 @@ class WindingNumber:
 
 
 def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                           max_hits: int = 10_000) -> np.ndarray:  # fmt: skip
+                           max_hits: int = 10_000, bvh=None) -> np.ndarray:  # fmt: skip
     """Winding numbers (P,) int64 of the closed mesh (V, 3) / (F, 3) at points (P, 3), counted
     as :class:`WindingNumber` counts them (a +z ray from each point; +1 per crossed triangle
-    facing +z, −1 per one facing −z) but with Embree's BVH ray caster: every ray is cast again
-    just past its last hit until it leaves the mesh.  Several times faster for one query
-    (the BVH is built per call; measured in benchmarks/bench_animate.py).  Float32; points are
-    jittered by 1e-6 m in xy so that no ray runs exactly through an edge.  Needs embreex.
+    facing +z, −1 per one facing −z) but with Embree's BVH ray caster
+    (:class:`~xavatar.ops.embree.TriangleBVH`): every ray is cast again just past its last
+    hit until it leaves the mesh.  Several times faster for one query (measured in
+    benchmarks/bench_animate.py).  ``bvh``: a TriangleBVH already holding these vertices and
+    faces (e.g. refitted frame after frame), else one is built.  Float32; points are jittered
+    by 1e-6 m in xy so that no ray runs exactly through an edge.  Needs embreex.
     """
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
+    from xavatar.ops.embree import TriangleBVH
 
     points = np.asarray(points, np.float64).reshape(-1, 3)
     out = np.zeros(len(points), np.int64)
@@ -218,8 +219,7 @@ def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.n
         return out
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
     facing = np.sign(_signed_xy_area2(vertices[faces])).astype(np.int64)  # +1: looks +z
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, vertices.astype(np.float32), faces.astype(np.int32))
+    bvh = TriangleBVH(vertices, faces) if bvh is None else bvh
     origins = points.copy()
     origins[:, :2] += np.random.default_rng(0).uniform(-1e-6, 1e-6, (len(points), 2))
     origins = origins.astype(np.float32)
@@ -228,26 +228,28 @@ def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.n
     for _ in range(max_hits):
         if not len(active):
             break
-        hit = scene.run(origins[active], up[active], output=1)
-        crossed = hit["primID"] >= 0
-        active, prim = active[crossed], hit["primID"][crossed]
+        t, prim = bvh.intersect(origins[active], up[active])
+        crossed = prim >= 0
+        active, prim = active[crossed], prim[crossed]
         out[active] += facing[prim]
-        origins[active, 2] += hit["tfar"][crossed] + 1e-6  # just past the crossing
+        origins[active, 2] += t[crossed] + 1e-6  # just past the crossing
     return out
 
 
-def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                    bvh=None) -> np.ndarray:  # fmt: skip
     """Winding numbers (P,) of the closed mesh (V, 3) / (F, 3) at points (P, 3), for one
-    query: :func:`embree_winding_numbers` where embreex is installed, else
+    query: :func:`embree_winding_numbers` (with ``bvh`` if given) where Embree loads, else
     :class:`WindingNumber` (the reference; numpy only)."""
-    try:
-        import embreex  # noqa: F401
-    except ImportError:
+    from xavatar.ops import embree
+
+    if bvh is None and not embree.available():
         return WindingNumber(vertices, faces)(points)
-    return embree_winding_numbers(vertices, faces, points)
+    return embree_winding_numbers(vertices, faces, points, bvh=bvh)
 
 
-def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-3
+def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-3, bvh=None,
+                    normals: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Drop the faces of a self-intersecting closed mesh that lie inside another part of it.
 
@@ -257,14 +259,17 @@ def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-
     all canonical correspondences (SNARF, X-Avatar) — so surface lying inside another part is
     not surface.  A vertex is interior when the point ``offset`` (m) outside it along its
     normal has winding number ≥ 1; a face goes when two of its vertices are interior.
-    Returns the kept vertices (V', 3), faces (F', 3) re-indexed and the kept vertex indices
-    (V',) into the input.
+    ``bvh``: a :class:`~xavatar.ops.embree.TriangleBVH` already holding this mesh (the
+    tracked avatar refits one per frame); ``normals`` (V, 3): the mesh's
+    :func:`vertex_normals`, where the caller has them already.  Returns the kept vertices
+    (V', 3), faces (F', 3) re-indexed and the kept vertex indices (V',) into the input.
     """
     vertices = np.asarray(vertices)
     if len(faces) == 0:
         return vertices, faces, np.arange(len(vertices))
-    probe = vertices + offset * vertex_normals(vertices, faces)
-    interior = winding_numbers(vertices, faces, probe) >= 1
+    normals = vertex_normals(vertices, faces) if normals is None else normals
+    probe = vertices + offset * normals
+    interior = winding_numbers(vertices, faces, probe, bvh=bvh) >= 1
     keep_face = interior[faces].sum(1) < 2
     if keep_face.all():
         return vertices, faces, np.arange(len(vertices))

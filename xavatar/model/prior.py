@@ -151,12 +151,20 @@ class BodySDFPrior(nn.Module):
 
     def expression_shift(self, xc: Tensor, expression: Tensor) -> Tensor:
         """Outward surface shift (m) at xc (B, …, 3) for expressions (B, E) → (B, …)."""
-        flat = xc.reshape(-1, 3)
+        flat = xc.reshape(xc.shape[0], -1, 3)
         box = self.expressions
-        inside = ((flat >= box.box_min[0]) & (flat <= box.box_max[0])).all(-1)
-        a = box.interpolate([self.shifts], flat) * inside[:, None]  # (P, E)
-        a = a.view(xc.shape[0], -1, a.shape[-1])
-        return (a * expression[:, None, :]).sum(-1).view(xc.shape[:-1])
+        inside = ((flat >= box.box_min[0]) & (flat <= box.box_max[0])).all(-1)  # (B, P)
+        if torch.is_grad_enabled():  # one differentiable expression over every point
+            a = box.interpolate([self.shifts], flat.reshape(-1, 3)) * inside.reshape(-1, 1)
+            a = a.view(xc.shape[0], -1, a.shape[-1])
+            return (a * expression[:, None, :]).sum(-1).view(xc.shape[:-1])
+        # without autograd only the points in the head's box are looked up (the rest are 0)
+        out = flat.new_zeros(flat.shape[:2])
+        b, p = inside.nonzero(as_tuple=True)
+        if len(b):
+            a = box.interpolate([self.shifts], flat[b, p])  # (K, E)
+            out[b, p] = (a * expression[b]).sum(-1)
+        return out.view(xc.shape[:-1])
 
     def forward(self, logit: Tensor, xc: Tensor, expression: Tensor | None = None) -> Tensor:
         """Residual logits (B, …) at xc (B, …, 3) → prior + residual, and with ``self.support``

@@ -1,0 +1,1 @@
+"""Low-level geometric operations shared by the layers above (no xavatar imports)."""
