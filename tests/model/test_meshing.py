@@ -89,6 +89,17 @@ def test_winding_number_backends_agree_on_a_knot_of_sheets():
     assert reference.max() >= 4  # the knot is several sheets deep
     assert np.array_equal(embree_winding_numbers(v, f, probe), reference)
     assert np.array_equal(winding_numbers(v, f, probe), reference)
+    # along any ray the count is the same: random directions, and the probes' own normals
+    # (what remove_interior casts), through a BVH that was built elsewhere and refitted here
+    d = rng.normal(size=probe.shape)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[: len(v)] = np.asarray(mesh.vertex_normals)
+    from xavatar.ops.embree import TriangleBVH
+
+    bvh = TriangleBVH(v + 0.3, f)
+    bvh.update(v)
+    along = embree_winding_numbers(v, f, probe, bvh=bvh, directions=d)
+    assert np.array_equal(along, reference)
 
 
 def test_remove_interior_keeps_the_union_surface():

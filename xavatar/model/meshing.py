@@ -201,15 +201,19 @@ class WindingNumber:
 
 
 def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                           max_hits: int = 10_000, bvh=None) -> np.ndarray:  # fmt: skip
+                           max_hits: int = 10_000, bvh=None,
+                           directions: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Winding numbers (P,) int64 of the closed mesh (V, 3) / (F, 3) at points (P, 3), counted
-    as :class:`WindingNumber` counts them (a +z ray from each point; +1 per crossed triangle
-    facing +z, −1 per one facing −z) but with Embree's BVH ray caster
-    (:class:`~xavatar.ops.embree.TriangleBVH`): every ray is cast again just past its last
-    hit until it leaves the mesh.  Several times faster for one query (measured in
+    as :class:`WindingNumber` counts them (a ray from each point, +z by default; +1 per crossed
+    triangle facing along the ray, −1 per one facing against it) but with Embree's BVH ray
+    caster (:class:`~xavatar.ops.embree.TriangleBVH`): every ray is cast again just past its
+    last hit until it leaves the mesh.  Several times faster for one query (measured in
     benchmarks/bench_animate.py).  ``bvh``: a TriangleBVH already holding these vertices and
-    faces (e.g. refitted frame after frame), else one is built.  Float32; points are jittered
-    by 1e-6 m in xy so that no ray runs exactly through an edge.  Needs embreex.
+    faces (e.g. refitted frame after frame), else one is built.  ``directions`` (P, 3): each
+    point's ray direction (the count is the same along any ray of a closed mesh; a point just
+    outside the surface along its normal, cast along that normal, mostly leaves at once —
+    one query instead of several).  Float32; points are jittered by 1e-6 m so that no ray runs
+    exactly through an edge.  Needs embreex.
     """
     from xavatar.ops.embree import TriangleBVH
 
@@ -218,34 +222,45 @@ def embree_winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.n
     if len(faces) == 0 or len(points) == 0:
         return out
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
-    facing = np.sign(_signed_xy_area2(vertices[faces])).astype(np.int64)  # +1: looks +z
     bvh = TriangleBVH(vertices, faces) if bvh is None else bvh
     origins = points.copy()
-    origins[:, :2] += np.random.default_rng(0).uniform(-1e-6, 1e-6, (len(points), 2))
+    jitter = np.random.default_rng(0).uniform(-1e-6, 1e-6, (len(points), 3))
+    if directions is None:  # +z: only the faces' xy orientation matters
+        facing = np.sign(_signed_xy_area2(vertices[faces])).astype(np.int64)  # +1: looks +z
+        origins[:, :2] += jitter[:, :2]
+        rays = np.tile(np.float32([0.0, 0.0, 1.0]), (len(points), 1))
+    else:
+        tri = vertices[faces]
+        face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).astype(np.float32)
+        origins += jitter
+        rays = np.asarray(directions, np.float32).reshape(-1, 3)
     origins = origins.astype(np.float32)
-    up = np.tile(np.float32([0.0, 0.0, 1.0]), (len(points), 1))
     active = np.arange(len(points))
     for _ in range(max_hits):
         if not len(active):
             break
-        t, prim = bvh.intersect(origins[active], up[active])
+        t, prim = bvh.intersect(origins[active], rays[active])
         crossed = prim >= 0
-        active, prim = active[crossed], prim[crossed]
-        out[active] += facing[prim]
-        origins[active, 2] += t[crossed] + 1e-6  # just past the crossing
+        active, prim, t = active[crossed], prim[crossed], t[crossed]
+        if directions is None:
+            out[active] += facing[prim]
+        else:
+            along = np.einsum("ij,ij->i", face_normals[prim], rays[active])
+            out[active] += np.sign(along).astype(np.int64)
+        origins[active] += rays[active] * (t + 1e-6)[:, None]  # just past the crossing
     return out
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                    bvh=None) -> np.ndarray:  # fmt: skip
+                    bvh=None, directions: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Winding numbers (P,) of the closed mesh (V, 3) / (F, 3) at points (P, 3), for one
-    query: :func:`embree_winding_numbers` (with ``bvh`` if given) where Embree loads, else
-    :class:`WindingNumber` (the reference; numpy only)."""
+    query: :func:`embree_winding_numbers` (with ``bvh`` and ``directions`` if given) where
+    Embree loads, else :class:`WindingNumber` (the reference; numpy only, +z rays)."""
     from xavatar.ops import embree
 
     if bvh is None and not embree.available():
         return WindingNumber(vertices, faces)(points)
-    return embree_winding_numbers(vertices, faces, points, bvh=bvh)
+    return embree_winding_numbers(vertices, faces, points, bvh=bvh, directions=directions)
 
 
 def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-3, bvh=None,
@@ -269,12 +284,13 @@ def remove_interior(vertices: np.ndarray, faces: np.ndarray, offset: float = 1e-
         return vertices, faces, np.arange(len(vertices))
     normals = vertex_normals(vertices, faces) if normals is None else normals
     probe = vertices + offset * normals
-    interior = winding_numbers(vertices, faces, probe, bvh=bvh) >= 1
+    # cast along the normals: most probes leave the surface at once (see embree_winding_numbers)
+    interior = winding_numbers(vertices, faces, probe, bvh=bvh, directions=normals) >= 1
     keep_face = interior[faces].sum(1) < 2
     if keep_face.all():
         return vertices, faces, np.arange(len(vertices))
     faces = faces[keep_face]
-    used = np.unique(faces)
+    used = np.flatnonzero(np.bincount(faces.reshape(-1), minlength=len(vertices)))
     remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
     return vertices[used], remap[faces], used
