@@ -3,7 +3,8 @@ and track mode (extracted once, then moved onto each frame's iso-surface) vs fas
 mode (the faithful reference: extraction on a posed grid with root finding for every query),
 on a quick-preset run.  The motion is interpolated to --upsample × its frames (a take at a
 capture-like frame rate); each mode reports its mean s/frame, its first frame and the median
-of the later ones (track mode extracts on the first).  Writes benchmarks/results/animate.json.
+of the later ones (track mode extracts on the first).  The interior test of one skinned frame is
+timed against its numpy reference (``interior``).  Writes benchmarks/results/animate.json.
 
     python benchmarks/bench_animate.py [--run RUN --motion TAKE] [--no-exact]
 
@@ -65,12 +66,65 @@ def color_paths(run: Path, motion: Path) -> dict:
     return out
 
 
+def interior_paths(run: Path, motion: Path, resolution: int = 256) -> dict:
+    """The interior test of one raw skinned frame (``remove_interior``'s winding numbers at
+    the vertices' 1 mm probes) four ways: the numpy bucket grid along +z (the reference), a
+    new Embree BVH along +z and along the normals, and a refitted BVH along the normals (what
+    track mode does on later frames).  Seconds each and whether they agree."""
+    from xavatar.animate.animator import load_motion
+    from xavatar.methods import load_run
+    from xavatar.model.extract import SurfaceTracker
+    from xavatar.model.meshing import WindingNumber, embree_winding_numbers, vertex_normals
+    from xavatar.ops.embree import TriangleBVH
+
+    model, _ = load_run(run)
+    _, params = load_motion(motion, model.body)
+    with torch.no_grad():
+        posed, cond = model.body(params), model.body.condition(params)
+        xc, f = SurfaceTracker(model.avatar, resolution).surface(cond[:1])
+        skin = model.avatar.deformer.forward_skinning
+        picks = (0, min(3, params.batch_size - 1))
+        frames = [skin(xc, posed.bone_transforms[i : i + 1])[0].numpy().astype(np.float64)
+                  for i in picks]  # fmt: skip
+    v = frames[-1]
+    n = vertex_normals(v, f)
+    probe = v + 1e-3 * n
+    out, results = {"vertices": len(v), "faces": len(f)}, {}
+
+    def timed(name, fn):
+        start = time.perf_counter()
+        results[name] = fn() >= 1
+        out[f"{name}_s"] = time.perf_counter() - start
+
+    timed("numpy_z", lambda: WindingNumber(v, f)(probe))
+    timed("embree_z", lambda: embree_winding_numbers(v, f, probe))
+    timed("embree_normals", lambda: embree_winding_numbers(v, f, probe, directions=n))
+    bvh = TriangleBVH(frames[0], f)  # built for an earlier frame, refitted to this one
+    timed("refit_normals", lambda: (bvh.update(v), embree_winding_numbers(
+        v, f, probe, bvh=bvh, directions=n))[1])  # fmt: skip
+    out["interior_vertices"] = int(results["numpy_z"].sum())
+    for name in ("embree_z", "embree_normals", "refit_normals"):
+        out[f"{name}_disagreements"] = int((results[name] != results["numpy_z"]).sum())
+        out[f"ratio_numpy_vs_{name}"] = out["numpy_z_s"] / out[f"{name}_s"]
+    print(f"interior test ({len(v)} vertices): numpy {out['numpy_z_s']:.2f} s, Embree +z "
+          f"{out['embree_z_s']:.3f} s, along normals {out['embree_normals_s']:.3f} s, refitted "
+          f"{out['refit_normals_s']:.3f} s; disagreements "
+          f"{[out[k + '_disagreements'] for k in ('embree_z', 'embree_normals', 'refit_normals')]}"
+          f" of {out['interior_vertices']} interior")  # fmt: skip
+    return out
+
+
+#: Components of at least this many faces count as parts of the avatar (surface_distances).
+MAJOR_FACES = 200
+
+
 def surface_distances(reference: Path, tracked: Path, every: int = 1) -> dict:
     """Every ``every``-th frame: symmetric mean and max vertex-to-surface distance (mm)
-    between the meshes of two animate outputs, and their component counts."""
+    between the meshes of two animate outputs, and their component counts (all, and those of
+    at least ``MAJOR_FACES`` faces: interior removal leaves slivers of a few faces)."""
     import trimesh
 
-    out = {"frames": [], "mean": [], "max": [], "components": []}
+    out = {"frames": [], "mean": [], "max": [], "components": [], "major_components": []}
     for k, a_path in enumerate(sorted(reference.glob("*_def.ply"))):
         if k % every:
             continue
@@ -81,8 +135,10 @@ def surface_distances(reference: Path, tracked: Path, every: int = 1) -> dict:
         out["frames"].append(k)
         out["mean"].append(float(500 * (d1.mean() + d2.mean())))
         out["max"].append(float(1000 * max(d1.max(), d2.max())))
-        out["components"].append([len(a.split(only_watertight=False)),
-                                  len(b.split(only_watertight=False))])  # fmt: skip
+        parts = [a.split(only_watertight=False), b.split(only_watertight=False)]
+        out["components"].append([len(p) for p in parts])
+        out["major_components"].append([sum(len(m.faces) >= MAJOR_FACES for m in p)
+                                        for p in parts])  # fmt: skip
     return out
 
 
@@ -147,7 +203,8 @@ def main() -> None:
             d, ratio = report[f"track_vs_fast_{res}_mm"], report[f"ratio_fast_vs_track_{res}"]
             print(f"track vs fast (reference) at {res}³: {ratio:.1f}x"
                   f" faster, mean distance {max(d['mean']):.3f} mm, max {max(d['max']):.1f} mm,"
-                  f" components {d['components']}")  # fmt: skip
+                  f" components {d['components']} (≥ {MAJOR_FACES} faces:"
+                  f" {d['major_components']})")  # fmt: skip
         if args.no_exact:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(report, indent=1))
@@ -162,6 +219,7 @@ def main() -> None:
         )
         print(f"fast vs exact (reference) at 64³: {report['ratio_exact_vs_fast_64']:.1f}x")
         report["colors"] = color_paths(run, motion)
+        report["interior"] = interior_paths(run, motion)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
 
