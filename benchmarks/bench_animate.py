@@ -4,7 +4,10 @@ mode (the faithful reference: extraction on a posed grid with root finding for e
 on a quick-preset run.  The motion is interpolated to --upsample × its frames (a take at a
 capture-like frame rate); each mode reports its mean s/frame, its first frame and the median
 of the later ones (track mode extracts on the first).  The interior test of one skinned frame is
-timed against its numpy reference (``interior``).  Writes benchmarks/results/animate.json.
+timed against its numpy reference (``interior``), and track mode at 256³ over a longer
+interpolation of the take (``track_256_long``: --long-upsample, default 20×; the first frame's
+extraction amortised as over a real sequence, peak RSS of its own process).  Writes
+benchmarks/results/animate.json.
 
     python benchmarks/bench_animate.py [--run RUN --motion TAKE] [--no-exact]
 
@@ -142,6 +145,33 @@ def surface_distances(reference: Path, tracked: Path, every: int = 1) -> dict:
     return out
 
 
+def long_sequence(run: Path, motion: Path, factor: int, tmp: Path,
+                  resolution: int = 256) -> dict:  # fmt: skip
+    """Track mode over the motion interpolated to ``factor`` × its frames (a longer take, where
+    the first frame's extraction is amortised as in a real sequence), in a child process so
+    that its peak RSS is its own: frames, mean / first / later-median s per frame, peak RSS."""
+    import resource
+    import subprocess
+    import sys
+
+    long_motion = upsampled_motion(run, motion, factor, tmp / f"motion_x{factor}.npz")
+    result = tmp / "long.json"
+    code = ("import json, sys; from xavatar.animate.animator import animate; "
+            f"s = animate({str(run)!r}, {str(long_motion)!r}, {str(tmp / 'long')!r}, "
+            f"resolution={resolution}, mode='track', force=True); "
+            f"json.dump(s['frame_seconds'], open({str(result)!r}, 'w'))")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True, stderr=subprocess.DEVNULL)
+    frames = json.loads(result.read_text())
+    peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2  # KiB on Linux
+    out = {"frames": len(frames), "s_per_frame": float(np.mean(frames)),
+           "first_frame_s": frames[0], "later_frames_median_s": float(np.median(frames[1:])),
+           "peak_rss_gb": peak_gb, "resolution": resolution}  # fmt: skip
+    print(f"track {resolution}³ over {len(frames)} frames: {out['s_per_frame']:.2f} s/frame "
+          f"(first {frames[0]:.2f} s, later median {out['later_frames_median_s']:.2f} s), "
+          f"peak RSS {peak_gb:.2f} GB")  # fmt: skip
+    return out
+
+
 def upsampled_motion(run: Path, motion: Path, factor: int, path: Path) -> Path:
     """The motion's frames as an npz at 30 / ``factor`` fps, which animate reads at 30 fps:
     ``factor`` × as many frames, in-betweens interpolated (slerp) by the motion importer —
@@ -165,6 +195,9 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=1, help="animate every n-th motion frame")
     ap.add_argument("--compare-every", type=int, default=3,
                     help="compare track and fast meshes on every n-th animated frame")
+    ap.add_argument("--long-upsample", type=int, default=20,
+                    help="also time track mode at 256³ on the motion interpolated to this many "
+                         "times its frames, in its own process (peak RSS); 0: skip")
     ap.add_argument("--no-exact", action="store_true",
                     help="skip the exact-mode reference at 64³ and the colour paths (minutes)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "animate.json")
@@ -172,6 +205,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run, motion = (args.run, args.motion) if args.run else _tiny_run(tmp)
+        take = motion  # the take as recorded (motion becomes its interpolation)
         if args.upsample > 1:
             motion = upsampled_motion(run, motion, args.upsample, tmp / "motion.npz")
         report = {"run": str(run), "upsample": args.upsample, "every": args.every,
@@ -205,6 +239,9 @@ def main() -> None:
                   f" faster, mean distance {max(d['mean']):.3f} mm, max {max(d['max']):.1f} mm,"
                   f" components {d['components']} (≥ {MAJOR_FACES} faces:"
                   f" {d['major_components']})")  # fmt: skip
+        if args.long_upsample > 0:
+            report["track_256_long"] = long_sequence(run, take,
+                                                     args.long_upsample, tmp)  # fmt: skip
         if args.no_exact:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(report, indent=1))
