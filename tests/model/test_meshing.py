@@ -1,8 +1,6 @@
 """Mesh operations: winding numbers of self-intersecting meshes, and removing the surface that
 lies inside another part of a mesh (the union a forward-skinned surface stands for)."""
 
-import importlib.util
-
 import numpy as np
 import pytest
 import torch
@@ -15,6 +13,7 @@ from xavatar.model.meshing import (
     remove_interior,
     winding_numbers,
 )
+from xavatar.ops import embree
 
 #: the two winding-number implementations: the numpy reference and the Embree ray caster
 BACKENDS = {
@@ -22,8 +21,8 @@ BACKENDS = {
     "embree": embree_winding_numbers,
 }
 #: embreex is a dependency on x86_64 only (pyproject.toml)
-needs_embree = pytest.mark.skipif(importlib.util.find_spec("embreex") is None,
-                                  reason="embreex is not installed")  # fmt: skip
+needs_embree = pytest.mark.skipif(not embree.available(),
+                                  reason="the Embree library of embreex does not load")  # fmt: skip
 #: every backend, the Embree one skipped without embreex
 BACKEND_PARAMS = [pytest.param(b, marks=needs_embree) if b == "embree" else b for b in BACKENDS]
 
