@@ -76,7 +76,7 @@ def interior_paths(run: Path, motion: Path, resolution: int = 256) -> dict:
     track mode does on later frames).  Seconds each and whether they agree."""
     from xavatar.animate.animator import load_motion
     from xavatar.methods import load_run
-    from xavatar.model.extract import SurfaceTracker
+    from xavatar.model.extract import canonical_surface
     from xavatar.model.meshing import WindingNumber, embree_winding_numbers, vertex_normals
     from xavatar.ops.embree import TriangleBVH
 
@@ -84,7 +84,8 @@ def interior_paths(run: Path, motion: Path, resolution: int = 256) -> dict:
     _, params = load_motion(motion, model.body)
     with torch.no_grad():
         posed, cond = model.body(params), model.body.condition(params)
-        xc, f = SurfaceTracker(model.avatar, resolution).surface(cond[:1])
+        v0, f = canonical_surface(model.avatar, cond[:1], resolution)
+        xc = torch.from_numpy(v0)[None]
         skin = model.avatar.deformer.forward_skinning
         picks = (0, min(3, params.batch_size - 1))
         frames = [skin(xc, posed.bone_transforms[i : i + 1])[0].numpy().astype(np.float64)

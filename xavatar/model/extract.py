@@ -89,10 +89,13 @@ def posed_mesh(
     else:
         raise ValueError(f"unknown mesh mode {mode!r}; use fast or exact")
     xd = np.asarray(xd)
+    remove = interior == "remove" and mode != "exact"  # exact mode's grid already is the union
     # the posed mesh's normals serve the interior probes and the texture field's input (the
     # kept vertices' normals: computed before removal, so the surface they lie on decides)
-    posed_normals = vertex_normals(xd, f) if len(f) else np.zeros_like(xd, np.float32)
-    if interior == "remove" and mode != "exact":  # exact mode's grid already is the union
+    posed_normals = None
+    if remove or normals == "mesh":
+        posed_normals = vertex_normals(xd, f) if len(f) else np.zeros_like(xd, np.float32)
+    if remove:
         xd, f, kept = remove_interior(xd, f, bvh=bvh, normals=posed_normals)
         if len(kept) < xc.shape[1]:
             posed_normals = posed_normals[kept]

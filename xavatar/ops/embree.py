@@ -165,10 +165,10 @@ class TriangleBVH:
         lanes = words[:, : (_RAY_FIELDS + _HIT_FIELDS) * _PACKET].reshape(packets, -1, _PACKET)
         bits = lanes.view(np.uint32)
 
-        def put(field: int, values, view=lanes) -> None:
-            flat = np.zeros(m, view.dtype)
+        def put(field: int, values) -> None:
+            flat = np.zeros(m, np.float32)
             flat[:n] = values
-            view[:, field] = flat.reshape(packets, _PACKET)
+            lanes[:, field] = flat.reshape(packets, _PACKET)
 
         origins = np.asarray(origins, np.float32)
         directions = np.asarray(directions, np.float32)
