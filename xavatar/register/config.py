@@ -37,6 +37,12 @@ class RegisterConfig:
     there the scan around the hand knows the fingers better than the detector (measured on
     the minimal synthetic subject: hand vertex error 14.9 / 13.4 mm at 3.0, 7.3 / 8.9 at 0.5
     with the hand Chamfer below)."""
+    surface_landmark_weight: float = 0.1
+    """Scale of the landmark weights in the per-frame stages that also fit the scan (surface,
+    hands, face).  Low: where the scan is skin it knows the pose better than the detector
+    (measured at the true shape, minimal subject: body / face vertex error 6.6 / 4.2 mm at
+    1.0, 4.1 / 2.2 at 0.1; the skirt subject's body joints 13.2 → 14.4 mm, face landmarks
+    6.5 → 3.1 mm)."""
     hand_surface: float = 2.0
     """Weight of the hand-region Chamfer term in the hands and face stages (0: off)."""
     surface_samples: int = 6000

@@ -57,11 +57,18 @@ _MESH_RE = re.compile(r"^mesh-f(\d+)\.pkl$")
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 
 
-def _stages(scale: float, hand_weight: float = 3.0, hand_surface: float = 0.0) -> list[Stage]:
+def _stages(
+    scale: float,
+    hand_weight: float = 3.0,
+    hand_surface: float = 0.0,
+    surface_landmarks: float = 1.0,
+) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
     ``hand_weight``: the hand landmarks' weight in the hands and face stages;
-    ``hand_surface``: the hand-region Chamfer weight there (see :class:`Stage`)."""
+    ``hand_surface``: the hand-region Chamfer weight there (see :class:`Stage`);
+    ``surface_landmarks``: scale of every landmark weight in the stages that also fit the scan
+    (see :attr:`RegisterConfig.surface_landmark_weight`)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
@@ -70,41 +77,48 @@ def _stages(scale: float, hand_weight: float = 3.0, hand_surface: float = 0.0) -
     allpts = {**body, **hands, **face}
     late = {"body": 1.0, "left_hand": hand_weight, "right_hand": hand_weight}
     pose_free = ("global", "transl", "body")
+
+    def weak(groups: dict[str, float]) -> dict[str, float]:
+        return {g: w * surface_landmarks for g, w in groups.items()}
+
     return [
         Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
         Stage("body", (*pose_free, "left_hand", "right_hand"), n(8), 0.03, allpts, sigma_cm=20,
               pose_prior=1e-2),
-        Stage("surface", (*pose_free, "left_hand", "right_hand"), n(10), 0.01, allpts,
+        Stage("surface", (*pose_free, "left_hand", "right_hand"), n(10), 0.01, weak(allpts),
               scan_to_body=2.0, body_to_scan=1.0,
               sigma_cm=3, pose_prior=1e-3, penetration=0.1),
         Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
-              {**late, "face": 1.0}, scan_to_body=2.0, hand_surface=hand_surface,
+              weak({**late, "face": 1.0}), scan_to_body=2.0, hand_surface=hand_surface,
               body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
-              0.01, {**late, "face": 3.0}, hand_surface=hand_surface,
+              0.01, weak({**late, "face": 3.0}), hand_surface=hand_surface,
               scan_to_body=2.0, body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3,
               expression_prior=1e-2),
     ]  # fmt: skip
 
 
 def _shape_stages(scale: float) -> list[Stage]:
-    """One round of shape estimation: pose against the surface at the current shape, then the
-    shape alone (poses held), then both."""
+    """One round of shape estimation: pose and shape together against the surface.
+
+    Measured on the minimal synthetic subject (issue 13), from the same start, 8 rounds:
+    alternating pose-only, shape-only and joint stages ended 13.5 mm (canonical mean vertex
+    distance) from the true shape, one joint stage of the same total length 8.3 mm — pose
+    and shape are coupled (stature against bent limbs), so alternating crawls."""
 
     def n(k: int) -> int:
         return max(1, round(k * scale))
 
     pose = ("global", "transl", "body", "left_hand", "right_hand")
-    # the shape is read off the surface; landmarks (whose definitions carry a few cm of
-    # detector bias at hips and shoulders) only keep the pose in place
-    groups = {"body": 0.2, "left_hand": 0.2, "right_hand": 0.2, "face": 0.2}
+    # the shape is read off the surface.  Landmarks only keep the pose in its basin: their
+    # definitions carry ~2 cm of detector bias (23 mm mean on the body joints of the true
+    # fit), which at weight 0.2 outweighed the whole surface term and pulled the shape off.
+    groups = {"body": 0.02, "left_hand": 0.02, "right_hand": 0.02, "face": 0.02}
+    # one-sided: clothing outside the body stops pulling it outwards (skirt subject: posed
+    # vertex error of the shape frames 31 → 9 mm; no change on bare skin)
     surface = {"scan_to_body": 2.0, "body_to_scan": 1.0, "sigma_cm": 3, "pose_prior": 1e-3,
-               "shape_prior": 1e-3}  # fmt: skip
-    return [
-        Stage("shape_pose", pose, n(6), 0.01, groups, **surface),
-        Stage("shape", ("shape",), n(6), 0.01, groups, **surface),
-        Stage("shape_joint", (*pose, "shape"), n(6), 0.01, groups, **surface),
-    ]
+               "shape_prior": 1e-3, "clothing_sigma_cm": 1.0}  # fmt: skip
+    return [Stage("shape_joint", (*pose, "shape"), n(18), 0.01, groups, **surface)]
 
 
 # ---- input -----------------------------------------------------------------------------------
@@ -298,7 +312,7 @@ class Registrar:
             state = previous.detach()
             scale *= self.config.warm_iterations
         c = self.config
-        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface)
+        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight)
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:
