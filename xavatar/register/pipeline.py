@@ -62,13 +62,15 @@ def _stages(
     hand_weight: float = 3.0,
     hand_surface: float = 0.0,
     surface_landmarks: float = 1.0,
+    clothing_sigma_cm: float | None = None,
 ) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
     ``hand_weight``: the hand landmarks' weight in the hands and face stages;
     ``hand_surface``: the hand-region Chamfer weight there (see :class:`Stage`);
     ``surface_landmarks``: scale of every landmark weight in the stages that also fit the scan
-    (see :attr:`RegisterConfig.surface_landmark_weight`)."""
+    (see :attr:`RegisterConfig.surface_landmark_weight`); ``clothing_sigma_cm``: their
+    clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
@@ -81,7 +83,7 @@ def _stages(
     def weak(groups: dict[str, float]) -> dict[str, float]:
         return {g: w * surface_landmarks for g, w in groups.items()}
 
-    return [
+    stages = [
         Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
         Stage("body", (*pose_free, "left_hand", "right_hand"), n(8), 0.03, allpts, sigma_cm=20,
               pose_prior=1e-2),
@@ -96,6 +98,8 @@ def _stages(
               scan_to_body=2.0, body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3,
               expression_prior=1e-2),
     ]  # fmt: skip
+    return [replace(st, clothing_sigma_cm=clothing_sigma_cm) if st.scan_to_body > 0 else st
+            for st in stages]  # fmt: skip
 
 
 def _shape_stages(scale: float) -> list[Stage]:
@@ -312,7 +316,8 @@ class Registrar:
             state = previous.detach()
             scale *= self.config.warm_iterations
         c = self.config
-        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight)
+        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
+                         c.clothing_sigma_cm)  # fmt: skip
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:

@@ -1,0 +1,115 @@
+"""What do our own registrations cost an avatar?  (issue 13: within 15 % of the true ones)
+
+    python benchmarks/bench_register_train.py [--out DIR] [--threads 2]
+
+The quick demo's subject (skirt) is registered whole by ``xavatar register``'s pipeline with
+the real MediaPipe detector and ``--shape-from`` a minimally clothed take of the same person
+(``synth --minimal``, same phenotype and seed); the true ``ANNY/`` folders and body file are
+not read.  X-Avatar is then trained twice with the quick demo's settings — on the true
+registrations and on ours — animated with the matching registrations of the test scans
+(true ones / ours) and evaluated against the true test scans with the demo's metrics.
+
+Writes benchmarks/results/register_train.json: the registration's errors against the truth
+(as bench_register), its cost, and both avatars' metrics with the relative change.  About
+40 minutes on 2 cores.
+"""
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from xavatar.animate.animator import animate
+from xavatar.data.subject_body import open_subject_body
+from xavatar.data.synth.subject import synthesize_subject
+from xavatar.data.xhumans import Subject
+from xavatar.demo import demo_settings, method_config
+from xavatar.eval.evaluate import evaluate
+from xavatar.methods import get_method
+from xavatar.register.calibrate import calibrate_landmarks
+from xavatar.register.config import RegisterConfig
+from xavatar.register.detect import MediapipeDetector
+from xavatar.register.pipeline import register_subject
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_register import _errors  # noqa: E402
+
+KEYS = ("all/cd", "hands/cd", "face/cd", "all/cd_max", "all/nc", "all/psnr")
+
+
+def _avatar(subject: Path, motion_root: Path, gt: Path, root: Path, settings) -> dict:
+    """Train X-Avatar on ``subject``, animate the test takes of ``motion_root``, evaluate."""
+    method = get_method("xavatar")
+    start = time.perf_counter()
+    method.fit(subject, root / "run", method_config(method, settings))
+    trained = time.perf_counter() - start
+    for take in Subject.open(motion_root).all_takes("test"):
+        animate(root / "run", take.path, root / "pred" / take.name,
+                resolution=settings.resolution)  # fmt: skip
+    r = evaluate(root / "pred", gt, "test", root / "metrics.json", samples=settings.samples,
+                 views=settings.views, image_size=settings.image_size)  # fmt: skip
+    return {**{k: round(float(r["mean"][k]), 4) for k in KEYS},
+            "train_seconds": round(trained, 1)}  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, help="keep the subjects and runs here")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(args.threads)
+    settings = demo_settings(quick=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out or Path(tmp)
+        subject, minimal, reg = root / "subject", root / "minimal", root / "registered"
+        synthesize_subject(subject, settings.synth)
+        bare = replace(settings.synth, skirt=False, minimal=True, frames=2, test_frames=2,
+                       train_takes=1, test_takes=1)  # fmt: skip
+        synthesize_subject(minimal, bare)
+        detector = MediapipeDetector()
+        start = time.perf_counter()
+        report = register_subject(subject, reg, shape_from=minimal, detector=detector,
+                                  force=True)  # fmt: skip
+        seconds = time.perf_counter() - start
+        truth, mine = Subject.open(subject), Subject.open(reg)
+        regressor, _ = calibrate_landmarks(open_subject_body(mine, None, None), detector)
+        registration = {
+            "frames": len(report["frames"]),
+            "shape_true": [round(float(s), 3) for s in truth.shape],
+            "shape_estimated": report["shape"]["shape"],
+            "seconds_shape": report["shape"]["seconds"],
+            "seconds_per_frame": report["seconds_per_frame"],
+            "seconds_total": round(seconds, 1),
+            "errors": _errors(truth, mine, regressor),
+        }
+        print("registration", json.dumps(registration))  # noqa: T201
+        true_arm = _avatar(subject, subject, subject, root / "true_reg", settings)
+        print("true registrations", json.dumps(true_arm))  # noqa: T201
+        our_arm = _avatar(reg, reg, subject, root / "our_reg", settings)
+        print("our registrations", json.dumps(our_arm))  # noqa: T201
+    change = {k: round(our_arm[k] / true_arm[k] - 1.0, 4) for k in ("all/cd", "hands/cd",
+                                                                    "face/cd")}  # fmt: skip
+    out = {
+        "note": "the quick demo's subject registered with --shape-from a minimal take of the "
+                "same person; X-Avatar trained with the quick demo's settings on the true "
+                "registrations and on ours, animated with the matching test registrations, "
+                "evaluated against the true test scans; 2 threads",
+        "registration": registration, "register_config": RegisterConfig().__dict__,
+        "avatar_true_registrations": true_arm, "avatar_our_registrations": our_arm,
+        "relative_change": change, "within_15_percent": all(v <= 0.15 for v in change.values()),
+    }  # fmt: skip
+    args.results.mkdir(parents=True, exist_ok=True)
+    (args.results / "register_train.json").write_text(json.dumps(out, indent=1))
+    print("change", change)  # noqa: T201
+
+
+if __name__ == "__main__":
+    main()
