@@ -1,6 +1,7 @@
 """What do our own registrations cost an avatar?  (issue 13: within 15 % of the true ones)
 
     python benchmarks/bench_register_train.py [--out DIR] [--threads 2]
+                                              [--clothing-sigma-cm S] [--name register_train]
 
 The quick demo's subject (skirt) is registered whole by ``xavatar register``'s pipeline with
 the real MediaPipe detector and ``--shape-from`` a minimally clothed take of the same person
@@ -63,7 +64,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="keep the subjects and runs here")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--clothing-sigma-cm", type=float, help="RegisterConfig.clothing_sigma_cm")
+    ap.add_argument("--name", default="register_train", help="results file name (no .json)")
     args = ap.parse_args()
+    config = RegisterConfig(clothing_sigma_cm=args.clothing_sigma_cm)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     settings = demo_settings(quick=True)
@@ -77,7 +81,7 @@ def main() -> None:
         detector = MediapipeDetector()
         start = time.perf_counter()
         report = register_subject(subject, reg, shape_from=minimal, detector=detector,
-                                  force=True)  # fmt: skip
+                                  config=config, force=True)  # fmt: skip
         seconds = time.perf_counter() - start
         truth, mine = Subject.open(subject), Subject.open(reg)
         regressor, _ = calibrate_landmarks(open_subject_body(mine, None, None), detector)
@@ -102,12 +106,12 @@ def main() -> None:
                 "same person; X-Avatar trained with the quick demo's settings on the true "
                 "registrations and on ours, animated with the matching test registrations, "
                 "evaluated against the true test scans; 2 threads",
-        "registration": registration, "register_config": RegisterConfig().__dict__,
+        "registration": registration, "register_config": config.__dict__,
         "avatar_true_registrations": true_arm, "avatar_our_registrations": our_arm,
         "relative_change": change, "within_15_percent": all(v <= 0.15 for v in change.values()),
     }  # fmt: skip
     args.results.mkdir(parents=True, exist_ok=True)
-    (args.results / "register_train.json").write_text(json.dumps(out, indent=1))
+    (args.results / f"{args.name}.json").write_text(json.dumps(out, indent=1))
     print("change", change)  # noqa: T201
 
 
