@@ -106,7 +106,7 @@ def _shape_stages(scale: float) -> list[Stage]:
     """One round of shape estimation: pose and shape together against the surface.
 
     Measured on the minimal synthetic subject (issue 13), from the same start, 8 rounds:
-    alternating pose-only, shape-only and joint stages ended 13.5 mm (canonical mean vertex
+    alternating pose-only, shape-only and joint stages ended 14.0 mm (canonical mean vertex
     distance) from the true shape, one joint stage of the same total length 8.3 mm — pose
     and shape are coupled (stature against bent limbs), so alternating crawls."""
 
