@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from tests.conftest import random_params
+from tests.fitting.test_fit import _landmarks
 from xavatar.fitting.fit import FitState, Fitter, ScanTarget
-from xavatar.fitting.landmarks import fit_regressor
 from xavatar.fitting.poser import Poser
 from xavatar.register.pipeline import _shape_stages
 
@@ -17,21 +17,19 @@ from xavatar.register.pipeline import _shape_stages
 def test_a_shape_round_from_the_truth_stays_there_against_biased_landmarks(anny_body):
     body = anny_body
     truth_shape = body.subject_shape[0].clone()
+    reg, _, _ = _landmarks(body, count=40)
+    count = reg.weight.shape[0]
     rng = np.random.default_rng(0)
-    cano = body.canonical()
-    v, j = cano.vertices[0].numpy(), cano.joints[0].numpy()
-    pts = np.concatenate([j[::4], v[rng.choice(len(v), 40, replace=False)]])
-    reg = fit_regressor([f"p{i}" for i in range(len(pts))], pts, v, j)
     params = random_params(body, batch_size=1, scale=0.1, expression=False)
     with torch.no_grad():
         posed = body(params)
         # every landmark 2 cm off in its own direction, as MediaPipe's are on clean renders
-        bias = rng.normal(size=(len(pts), 3))
+        bias = rng.normal(size=(count, 3))
         bias = 0.02 * bias / np.linalg.norm(bias, axis=1, keepdims=True)
         targets = reg(posed.vertices, posed.joints) + torch.from_numpy(bias).float()
     conf = torch.ones(targets.shape[:2])
     groups = dict(zip(("body", "left_hand", "right_hand", "face"),
-                      np.array_split(np.arange(len(pts)), 4), strict=True))  # fmt: skip
+                      np.array_split(np.arange(count), 4), strict=True))  # fmt: skip
     poser = Poser(body, shape=truth_shape, shape_step=0.05, expressions=False)
     fitter = Fitter(body, poser, reg, groups, shape_bounds=(0.0, 1.0))
     scan = ScanTarget.from_mesh(posed.vertices[0].numpy(), body.faces.numpy(), 3000)

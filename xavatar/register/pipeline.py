@@ -83,23 +83,22 @@ def _stages(
     def weak(groups: dict[str, float]) -> dict[str, float]:
         return {g: w * surface_landmarks for g, w in groups.items()}
 
-    stages = [
+    return [
         Stage("global", ("global", "transl"), n(3), 0.03, body, sigma_cm=30),
         Stage("body", (*pose_free, "left_hand", "right_hand"), n(8), 0.03, allpts, sigma_cm=20,
               pose_prior=1e-2),
         Stage("surface", (*pose_free, "left_hand", "right_hand"), n(10), 0.01, weak(allpts),
-              scan_to_body=2.0, body_to_scan=1.0,
+              scan_to_body=2.0, body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm,
               sigma_cm=3, pose_prior=1e-3, penetration=0.1),
         Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
               weak({**late, "face": 1.0}), scan_to_body=2.0, hand_surface=hand_surface,
-              body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
+              body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2,
+              pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
               0.01, weak({**late, "face": 3.0}), hand_surface=hand_surface,
-              scan_to_body=2.0, body_to_scan=1.0, sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3,
-              expression_prior=1e-2),
+              scan_to_body=2.0, body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm,
+              sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, expression_prior=1e-2),
     ]  # fmt: skip
-    return [replace(st, clothing_sigma_cm=clothing_sigma_cm) if st.scan_to_body > 0 else st
-            for st in stages]  # fmt: skip
 
 
 def _shape_stages(scale: float) -> list[Stage]:
