@@ -156,3 +156,42 @@ def test_several_surfaces_combine_by_their_median_distance():
         assert np.median(np.abs(got - true)) < 0.002
         assert ((got < 0) == (true < 0))[np.abs(true) > 0.01].all()
 
+
+
+def test_part_gains_blend_across_the_part_border():
+    """Two vertex clusters 10 cm apart, the first with gain 0.1: points at the first cluster
+    read 0.1, at the second 1, and half way (equal distances) the mean, linear in between."""
+    from xavatar.model.prior import part_gains
+
+    verts = np.array([[0.0, 0, 0], [0.0, 0.01, 0], [0.1, 0, 0], [0.1, 0.01, 0]])
+    gain = np.array([0.1, 0.1, 1.0, 1.0])
+    x = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.05, 0, 0], [0.0525, 0, 0], [0.0475, 0, 0]])
+    g = part_gains(verts, gain, x, blend=0.02)
+    # at 0.0525: d_out − d_in = 0.0475 − 0.0525 = −0.005 → share 0.5 − 0.25 = 0.25
+    expected = [0.1, 1.0, 0.55, 1 - 0.9 * 0.25, 1 - 0.9 * 0.75]
+    assert np.allclose(g, expected, atol=1e-6), g
+
+
+def test_residual_gain_scales_the_network_on_the_hands_only(anny_body):
+    """``residual_scale_hands`` multiplies the residual logit at hand vertices (and only
+    there: a foot keeps it whole); with it at 1 the prior is the plain residual sum."""
+    from xavatar.body import PartLabel
+
+    cfg = get_method("xavatar").config("quick").model
+    plain = XAvatar(cfg, anny_body).prior
+    cfg.residual_scale_hands = 0.1
+    gained = XAvatar(cfg, anny_body).prior
+    v, lab = anny_body.canonical_vertices.detach(), anny_body.part_labels
+    hand = v[lab == PartLabel.LEFT_HAND]
+    rest = v[(lab != PartLabel.LEFT_HAND) & (lab != PartLabel.RIGHT_HAND)]
+    # past the wrist blend and a voxel
+    hand = hand[torch.cdist(hand, rest).min(1).values > 0.02][None]
+    assert hand.shape[1] > 100
+    foot = v[v[:, 1].argmin()][None, None]
+    with torch.no_grad():
+        for x, factor in ((hand, 0.1), (foot, 1.0)):
+            one = torch.full(x.shape[:2], 2.0)
+            base = plain(torch.zeros_like(one), x)
+            assert torch.allclose(plain(one, x) - base, one)
+            assert torch.allclose(gained(one, x) - base, factor * one, atol=1e-5)
+    assert plain.gain is None and not any("gain" in k for k in gained.state_dict())

@@ -64,12 +64,18 @@ def build_prior(cfg: ModelConfig, body: BodyModel, vertices: np.ndarray | None =
     the ``depth`` prior joined with the naked body's)."""
     boxes = _part_boxes(body, cfg, prior=True)
     basis = body.expression_basis().cpu().numpy() if cfg.prior_expressions else None
+    naked = body.canonical_vertices.detach().cpu().numpy()
     if vertices is None:
-        vertices = body.canonical_vertices.detach().cpu().numpy()
+        vertices = naked
+    labels = body.part_labels.cpu().numpy()
+    gain = np.ones(len(labels), np.float32)
+    gain[np.isin(labels, (PartLabel.LEFT_HAND, PartLabel.RIGHT_HAND))] = cfg.residual_scale_hands
+    gain[np.isin(labels, (PartLabel.FACE, PartLabel.EYES_MOUTH))] = cfg.residual_scale_face
     return BodySDFPrior(np.asarray(vertices, np.float32), body.faces.cpu().numpy(), boxes,
                         support=cfg.support_distance, expression_basis=basis,
                         expression_box=boxes[-1], surfaces=surfaces,
-                        union_body=bool(surfaces) and cfg.geometry_prior == "depth")  # fmt: skip
+                        union_body=bool(surfaces) and cfg.geometry_prior == "depth",
+                        gain_vertices=naked, vertex_gain=gain)  # fmt: skip
 
 
 class XAvatar(nn.Module):

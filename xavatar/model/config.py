@@ -64,6 +64,16 @@ class ModelConfig:
     support_distance: float | None = None
     """With the body prior: canonical points farther than this (m) from the body are empty
     (at most prior.TRUNCATION).  None: no limit."""
+    residual_scale_hands: float = 1.0
+    """With a geometry prior: the residual network's logit is multiplied by this on the hands
+    (blended to 1 across the wrist; :func:`xavatar.model.prior.part_gains`).  1: a plain
+    residual everywhere (X-Avatar has no prior).  The priors' hands and face are the body
+    model's own, and the global residual network moves a 1 cm finger by the millimetres it
+    moves everything else: on the default demo's subject the scans prior alone scores Hands /
+    Face CD 0.73 / 0.45 mm, after 400 steps 1.03 / 0.54 (docs/model-and-training.md)."""
+    residual_scale_face: float = 1.0
+    """As ``residual_scale_hands``, on the face and the eyes / mouth (the prior's expressions
+    are the body model's; the hair and the rest of the head keep the full residual)."""
     prior_body_res: tuple[int, int, int] = (48, 96, 64)
     """Body grid (D, H, W) of the precomputed body SDF (body prior only)."""
     prior_part_res: tuple[int, int, int] = (40, 40, 40)

@@ -47,6 +47,27 @@ def expression_shifts(vertices: np.ndarray, faces: np.ndarray, basis: np.ndarray
     return (shift * np.clip(1 - dist / EXPRESSION_REACH, 0, 1)[:, None]).astype(np.float32)
 
 
+#: Width (m) over which a part's residual gain blends into the rest's (the wrist, the jaw line).
+GAIN_BLEND = 0.02
+
+
+def part_gains(vertices: np.ndarray, vertex_gain: np.ndarray, points: np.ndarray,
+               blend: float = GAIN_BLEND) -> np.ndarray:  # fmt: skip
+    """Residual gain at points (P, 3) from per-vertex gains (V,) of the canonical surface
+    (V, 3) → (P,): per gain value g ≠ 1, the share t of that part — 1 where the nearest
+    vertex of the part is ``blend``/2 nearer than the nearest other vertex, 0 where it is as
+    much farther, linear between — and gain 1 + Σ (g − 1) t."""
+    out = np.ones(len(points), np.float64)
+    for g in np.unique(vertex_gain):
+        if g == 1.0:
+            continue
+        part = vertex_gain == g
+        d_in = cKDTree(vertices[part]).query(points, workers=-1)[0]
+        d_out = cKDTree(vertices[~part]).query(points, workers=-1)[0]
+        out += (g - 1.0) * np.clip(0.5 + (d_out - d_in) / blend, 0.0, 1.0)
+    return out.astype(np.float32)
+
+
 class BodySDFPrior(nn.Module):
     """The canonical body's signed distance on voxel grids, optionally moved by the frame's
     expression: with ``expression_basis`` (E, V, 3) (the body model's canonical vertex
@@ -60,7 +81,8 @@ class BodySDFPrior(nn.Module):
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, boxes, samples: int = 400_000,
                  support: float | None = None, expression_basis: np.ndarray | None = None,
                  expression_box=None, surfaces: list | None = None,
-                 union_body: bool = False):  # fmt: skip
+                 union_body: bool = False, gain_vertices: np.ndarray | None = None,
+                 vertex_gain: np.ndarray | None = None):  # fmt: skip
         """``vertices`` (V, 3), ``faces`` (F, 3): the surface whose signed distance the grids
         hold (and whose normals the expression shifts follow).  ``surfaces``: instead, several
         closed meshes [(vertices, faces)] (the ``scans`` prior's carried scans) whose signed
@@ -68,9 +90,12 @@ class BodySDFPrior(nn.Module):
         to a frame whose carried scan put geometry where the others do not.  ``union_body``:
         the median is joined with the ``vertices`` surface (min of the distances: the naked
         body is inside the clothes) — the ``depth`` prior, whose fused surface leaves the
-        hands to the body (:func:`xavatar.train.displacements.fused_depth_surface`)."""
+        hands to the body (:func:`xavatar.train.displacements.fused_depth_surface`).
+        ``vertex_gain`` (V,) on ``gain_vertices`` (V, 3) (the naked canonical body): the
+        residual's gain per part (:func:`part_gains`, stored on the same grids); None: 1."""
         super().__init__()
         self.support = support
+        self.gain: int | None = None  # number of gain grids (buffers gain_0 …)
         self.expressions = None
         if expression_basis is not None:
             self.expressions = VoxelGrids([expression_box])
@@ -78,6 +103,14 @@ class BodySDFPrior(nn.Module):
             shifts = expression_shifts(vertices, faces, expression_basis, pts)
             self.shifts = nn.Parameter(torch.from_numpy(shifts), requires_grad=False)
         self.grids = VoxelGrids(boxes)
+        if vertex_gain is not None and np.any(vertex_gain != 1.0):
+            # recomputed from the body (under a second), not stored: a checkpoint's state
+            # holds the distances only, and the gain follows the config
+            self.gain = len(self.grids.res)
+            for k in range(self.gain):
+                pts = self.grids.centers(k).cpu().numpy()
+                g = torch.from_numpy(part_gains(gain_vertices, vertex_gain, pts))[:, None]
+                self.register_buffer(f"gain_{k}", g, persistent=False)
         if surfaces is None:  # the key of a single surface is that of its vertices alone
             spec = np.ascontiguousarray(vertices, np.float32).tobytes()
         else:
@@ -174,6 +207,11 @@ class BodySDFPrior(nn.Module):
         d = self.distance(xc)
         if self.expressions is not None and expression is not None:
             d = d - self.expression_shift(xc, expression)
+        if self.gain is not None:
+            flat = xc.reshape(-1, 3)
+            tables = [getattr(self, f"gain_{k}") for k in range(self.gain)]
+            gain = self.grids.interpolate(tables, flat)[:, 0]
+            logit = logit * gain.reshape(xc.shape[:-1])
         out = logit - PRIOR_SLOPE * d
         if self.support is not None:
             out = torch.minimum(out, PRIOR_SLOPE * (self.support - d))
