@@ -99,3 +99,29 @@ def test_tiny_rgbd_demo_end_to_end(tmp_path, anny_body):
     assert {c["claim"] for c in r["claims"]} == {"X-Avatar beats PINA on All CD",
                                                   "X-Avatar beats PINA on Hands CD"}  # fmt: skip
     assert r["timings"]["PINA"]["val_surface_mm"] > 0
+
+
+def test_the_default_demo_tests_on_the_quick_demos_scans(tmp_path, anny_body):
+    """The two demos differ on the train side only (frames per train take), so the default
+    demo's test scans are the quick demo's, byte for byte, and "longer training makes
+    nothing worse" compares the same frames.  Checked at a tiny size: more train frames
+    leave the test scans as they were."""
+    import hashlib
+    from dataclasses import asdict
+
+    from xavatar.data.synth.subject import synthesize_subject
+    from xavatar.demo import DEMO_PRESETS
+
+    quick, default = (asdict(DEMO_PRESETS[k].synth) for k in ("quick", "default"))
+    assert {k for k in quick if quick[k] != default[k]} == {"frames"}
+    assert quick["noise_mm"] == 0 and quick["holes"] == 0  # no draws from the shared generator
+
+    def test_scans(frames):
+        out = tmp_path / f"f{frames}"
+        synthesize_subject(out, SynthConfig(train_takes=1, test_takes=1, frames=frames,
+                                            test_frames=2, atlas_size=32, skirt=True))  # fmt: skip
+        files = sorted((out / "test" / "Take1" / "meshes_pkl").glob("mesh-*.pkl"))
+        return [hashlib.sha256(f.read_bytes()).hexdigest() for f in files]
+
+    fewer = test_scans(2)
+    assert len(fewer) == 2 and fewer == test_scans(4)

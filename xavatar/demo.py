@@ -85,8 +85,13 @@ DEMO_PRESETS = {
         resolution=192,
         overrides={"train.points_per_frame": 1000, "train.rgb_start": 30},
     ),
-    # 2-core CPU, ≤ 60 min: the default subject (72 train / 32 test frames), the quick preset
-    "default": DemoSettings(SynthConfig(skirt=True), steps=400, resolution=256),
+    # 2-core CPU, ≤ 60 min: more train frames (72) and steps, the quick preset with a cosine
+    # decay of the rate to 0.1× (at 400 steps a constant rate costs held-out accuracy; at 135 the
+    # decay costs the late-starting texture 1.5 dB).  Its test scans are the quick demo's (same
+    # takes and frame count: synth draws nothing at random for them), so "longer training makes
+    # nothing worse" compares the same 12 frames (tests/test_demo.py).
+    "default": DemoSettings(SynthConfig(skirt=True, test_frames=6), steps=400, resolution=256,
+                            overrides={"train.lr_final": 0.1}),
 }
 
 

@@ -20,7 +20,9 @@ from xavatar.train.config import NeuralConfig
 def snarf_config(base: NeuralConfig) -> NeuralConfig:
     """SNARF's settings on top of an X-Avatar config of the same sizes."""
     cfg = copy_config(base)
-    cfg.model = replace(cfg.model, condition="pose")
+    # no per-part residual gains: they read the body model's part labels (X-Avatar's)
+    cfg.model = replace(cfg.model, condition="pose", residual_scale_hands=1.0,
+                        residual_scale_face=1.0)  # fmt: skip
     # all-bone inits, never the registration's starts (those would give it X-Avatar's
     # part knowledge, and more); the quick preset's colour samples, which train only the
     # texture field (our addition: SNARF has none), keep their registration starts

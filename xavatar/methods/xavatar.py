@@ -36,6 +36,9 @@ QUICK = NeuralConfig(
         geometry_prior="scans",
         prior_expressions=True,
         support_distance=0.2,
+        # the prior's hands are the body model's: the residual at a tenth there (quick demo's
+        # subject: Hands CD 1.12 → 0.86 mm, All 5.36 → 5.42; docs/model-and-training.md)
+        residual_scale_hands=0.1,
         broyden_steps=30,
         chunk=60_000,
     ),
@@ -88,8 +91,10 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     # the scans prior's RGB-D twin fuses the train depth images instead
     prior = {"displaced": "body", "scans": "depth"}.get(cfg.model.geometry_prior,
                                                          cfg.model.geometry_prior)  # fmt: skip
+    # the hands' residual gain (issue 11) was measured in scan mode only: RGB-D keeps 1
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
-                        prior_expressions=False, geometry_prior=prior)  # fmt: skip
+                        prior_expressions=False, geometry_prior=prior,
+                        residual_scale_hands=1.0)  # fmt: skip
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
