@@ -49,11 +49,13 @@ def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
     for preset in ("quick", "paper"):
         scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
         # the texture feature grid stays off in RGB-D mode until it is measured there; the
-        # displaced and scans priors need scans: RGB-D's are the body's and the fused depth
+        # displaced and scans priors need scans: RGB-D's are the body's and the fused depth;
+        # the hands' residual gain was measured in scan mode only
         prior = scan["model"]["geometry_prior"]
         prior = {"displaced": "body", "scans": "depth"}.get(prior, prior)
         assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0,
-                                 "prior_expressions": False, "geometry_prior": prior}  # fmt: skip
+                                 "prior_expressions": False, "geometry_prior": prior,
+                                 "residual_scale_hands": 1.0}  # fmt: skip
         assert rgbd["train"]["lambda_tv"] == 0
         t = rgbd["train"]
         assert (t["lambda_bone"], t["lambda_normal"], t["lambda_eikonal"]) == (0, 0.1, 0.5)
@@ -76,6 +78,9 @@ def test_snarf_is_x_avatar_with_its_four_differences():
             expected.add("train.level_points")
         if x["train"]["part_skinning_lr_scale"] != 1.0:  # SNARF learns its fingers there
             expected.add("train.part_skinning_lr_scale")
+        for part in ("hands", "face"):  # per-part residual gains read X-Avatar's part labels
+            if x["model"][f"residual_scale_{part}"] != 1.0:
+                expected.add(f"model.residual_scale_{part}")
         assert diff == expected
         assert not s["train"]["registration_starts"]
         assert s["model"]["condition"] == "pose" and s["train"]["rig"] == "body_only"

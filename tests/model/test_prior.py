@@ -178,6 +178,7 @@ def test_residual_gain_scales_the_network_on_the_hands_only(anny_body):
     from xavatar.body import PartLabel
 
     cfg = get_method("xavatar").config("quick").model
+    cfg.residual_scale_hands = 1.0
     plain = XAvatar(cfg, anny_body).prior
     cfg.residual_scale_hands = 0.1
     gained = XAvatar(cfg, anny_body).prior
