@@ -157,7 +157,6 @@ def test_several_surfaces_combine_by_their_median_distance():
         assert ((got < 0) == (true < 0))[np.abs(true) > 0.01].all()
 
 
-
 def test_part_gains_blend_across_the_part_border():
     """Two vertex clusters 10 cm apart, the first with gain 0.1: points at the first cluster
     read 0.1, at the second 1, and half way (equal distances) the mean, linear in between."""

@@ -166,8 +166,10 @@ class BodySDFPrior(nn.Module):
             out.append(np.where(winding(pts) >= 1, -dist, dist))
         return out
 
-    def distance(self, xc: Tensor) -> Tensor:
-        """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…).
+    def distance(self, xc: Tensor, with_gain: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Signed distance (m, truncated) to the canonical body at xc (…, 3) → (…); with
+        ``with_gain`` (a prior with per-part gains) also the residual gain there (…), read in
+        the same grid lookup as a second channel (a lookup of its own doubled the prior's cost).
 
         The grids cover the body's box plus a margin; outside it the distance is the value at
         the nearest box point plus the distance to the box (capped at TRUNCATION) — an upper
@@ -175,12 +177,17 @@ class BodySDFPrior(nn.Module):
         border-clamped lookup would read the margin's few centimetres at any distance)."""
         shape = xc.shape[:-1]
         flat = xc.reshape(-1, 3)
-        d = self.grids.interpolate(list(self.sdf), flat)[:, 0]
+        tables = list(self.sdf)
+        if with_gain:
+            tables = [torch.cat([t, getattr(self, f"gain_{k}")], 1) for k, t in enumerate(tables)]
+        values = self.grids.interpolate(tables, flat)
+        d = values[:, 0]
         lo, hi = self.grids.box_min[0], self.grids.box_max[0]
         gap = (flat - torch.minimum(torch.maximum(flat, lo), hi)).square().sum(-1)
         # clamp before the root: a zero gap (inside the box) then has a zero, not NaN, gradient
         beyond = (d + gap.clamp_min(1e-12).sqrt()).clamp_max(TRUNCATION)
-        return torch.where(gap > 0, beyond, d).reshape(shape)
+        d = torch.where(gap > 0, beyond, d).reshape(shape)
+        return (d, values[:, 1].reshape(shape)) if with_gain else d
 
     def expression_shift(self, xc: Tensor, expression: Tensor) -> Tensor:
         """Outward surface shift (m) at xc (B, …, 3) for expressions (B, E) → (B, …)."""
@@ -204,14 +211,13 @@ class BodySDFPrior(nn.Module):
         (m) capped to empty beyond that distance from the body: canonical space far from the
         body is never occupied (no "ghost" geometry that no training correspondence ever
         reaches).  ``expression`` (B, E): the frames' expressions (with an expression basis)."""
-        d = self.distance(xc)
+        if self.gain is not None:
+            d, gain = self.distance(xc, with_gain=True)
+            logit = logit * gain
+        else:
+            d = self.distance(xc)
         if self.expressions is not None and expression is not None:
             d = d - self.expression_shift(xc, expression)
-        if self.gain is not None:
-            flat = xc.reshape(-1, 3)
-            tables = [getattr(self, f"gain_{k}") for k in range(self.gain)]
-            gain = self.grids.interpolate(tables, flat)[:, 0]
-            logit = logit * gain.reshape(xc.shape[:-1])
         out = logit - PRIOR_SLOPE * d
         if self.support is not None:
             out = torch.minimum(out, PRIOR_SLOPE * (self.support - d))
