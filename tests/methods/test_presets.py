@@ -50,12 +50,13 @@ def test_rgbd_presets_are_the_scan_ones_with_the_rgbd_objective():
         scan, rgbd = _resolved("xavatar", preset), _resolved("xavatar", f"{preset}-rgbd")
         # the texture feature grid stays off in RGB-D mode until it is measured there; the
         # displaced and scans priors need scans: RGB-D's are the body's and the fused depth;
-        # the hands' residual gain was measured in scan mode only
+        # the per-part residual gains were measured in scan mode only
         prior = scan["model"]["geometry_prior"]
         prior = {"displaced": "body", "scans": "depth"}.get(prior, prior)
         assert rgbd["model"] == {**scan["model"], "geometry": "sdf", "color_grid_channels": 0,
                                  "prior_expressions": False, "geometry_prior": prior,
-                                 "residual_scale_hands": 1.0}  # fmt: skip
+                                 "residual_scale_hands": 1.0,
+                                 "residual_scale_face": 1.0}  # fmt: skip
         assert rgbd["train"]["lambda_tv"] == 0
         t = rgbd["train"]
         assert (t["lambda_bone"], t["lambda_normal"], t["lambda_eikonal"]) == (0, 0.1, 0.5)

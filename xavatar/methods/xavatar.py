@@ -91,10 +91,10 @@ def rgbd_config(base: NeuralConfig, lr: float, points_per_frame: int, frames_per
     # the scans prior's RGB-D twin fuses the train depth images instead
     prior = {"displaced": "body", "scans": "depth"}.get(cfg.model.geometry_prior,
                                                          cfg.model.geometry_prior)  # fmt: skip
-    # the hands' residual gain (issue 11) was measured in scan mode only: RGB-D keeps 1
+    # the per-part residual gains (issue 11) were measured in scan mode only: RGB-D keeps 1
     cfg.model = replace(cfg.model, geometry="sdf", color_grid_channels=0,
                         prior_expressions=False, geometry_prior=prior,
-                        residual_scale_hands=1.0)  # fmt: skip
+                        residual_scale_hands=1.0, residual_scale_face=1.0)  # fmt: skip
     cfg.train = replace(
         cfg.train, lr=lr, lambda_normal=0.1, lambda_bone=0.0, lambda_eikonal=0.5,
         points_per_frame=points_per_frame, frames_per_batch=frames_per_batch,
