@@ -230,6 +230,20 @@ def test_depth_prior_lies_on_the_carried_scans(tiny_subject):
     on_fused, on_body = np.concatenate(on_fused), np.concatenate(on_body)
     assert np.median(on_fused) < 0.004, np.median(on_fused)
     assert np.mean(on_fused) < 0.7 * np.mean(on_body), (np.mean(on_fused), np.mean(on_body))
+    # the solid, not just its surface: inside where most carried scans are inside (the scans
+    # prior's median), on a 2 cm grid over the body
+    from xavatar.model.meshing import winding_numbers
+
+    cano = body.canonical_vertices.numpy()
+    lo, hi = cano.min(0) - 0.05, cano.max(0) + 0.05
+    grid = np.stack(np.meshgrid(*[np.arange(lo[c], hi[c], 0.02) for c in range(3)],
+                                indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
+    scans_inside = np.median([winding_numbers(v, f, grid) > 0.5
+                              for v, f in canonical_scans(subject, body, 4)], axis=0) > 0.5  # fmt: skip
+    with torch.no_grad():
+        fused_inside = (fused.distance(torch.from_numpy(grid).float()) < 0).numpy()
+    iou = (scans_inside & fused_inside).sum() / (scans_inside | fused_inside).sum()
+    assert iou > 0.85, iou
     hand = torch.from_numpy(body.canonical_vertices.numpy()[np.isin(body.part_labels.numpy(),
                                                                      hands)])  # fmt: skip
     with torch.no_grad():

@@ -54,8 +54,9 @@ class ModelConfig:
     distance of a few train scans carried into the canonical pose along their nearest body
     vertices: geometry that is no offset of a body vertex, a skirt bridging the legs, is there
     from step 0 too; scan mode only) or "depth" (RGB-D mode's "scans": residual on a few
-    train depth images fused in the canonical pose through the registration — median of
-    truncated projective distances, joined with the naked body; RGB-D mode only)."""
+    train depth images' points carried into the canonical pose along their nearest body
+    vertices and closed by Poisson reconstruction, joined with the naked body; RGB-D mode
+    only)."""
     prior_expressions: bool = False
     """With the body prior: move the prior's surface near the face with the frame's
     expression through the body model's own blend shapes (normal component, first order;

@@ -145,6 +145,23 @@ def _vertex_frames(subject: Subject, body: BodyModel, frames: int, split: str = 
     return cano_v, cano_rot, posed()
 
 
+def _carry_to_canonical(x: torch.Tensor, v: torch.Tensor, rot: torch.Tensor,
+                        cano_v: torch.Tensor, cano_rot: torch.Tensor,
+                        directions: torch.Tensor | None = None):  # fmt: skip
+    """Posed points x (N, 3) → canonical points (N, 3), float64 tensors, each along its nearest
+    posed vertex i: x_c = c_i + R_c,i R_i⁻¹ (x − v_i) (``v`` (V, 3) posed, ``rot`` (V, 3, 3)
+    their blended rotations, ``cano_*`` the canonical body's).  ``directions`` (N, 3) (normals)
+    turn with the same linear map and are renormalised.  Returns (points, directions or None,
+    nearest vertex (N,))."""
+    nearest = torch.from_numpy(cKDTree(v.numpy()).query(x.numpy(), workers=-1)[1])
+    carry = cano_rot[nearest] @ torch.linalg.inv(rot[nearest])  # (N, 3, 3)
+    xc = cano_v[nearest] + (carry @ (x - v[nearest])[..., None])[..., 0]
+    if directions is None:
+        return xc, None, nearest
+    d = (carry @ directions[..., None])[..., 0]
+    return xc, d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12), nearest
+
+
 def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
                     split: str = "train") -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """``frames`` train scans, evenly spread over the split, carried into the canonical pose:
@@ -164,90 +181,81 @@ def canonical_scans(subject: Subject, body: BodyModel, frames: int = 6,
     for take, i, v, rot in picks:
         scan = read_scan_pkl(take.mesh_file(take.frames[i]))
         x = torch.from_numpy(np.asarray(scan.vertices, np.float64))
-        nearest = torch.from_numpy(cKDTree(v.numpy()).query(x.numpy())[1])
-        rest = torch.linalg.solve(rot[nearest], (x - v[nearest])[..., None])
-        xc = cano_v[nearest] + (cano_rot[nearest] @ rest)[..., 0]
+        xc, _, _ = _carry_to_canonical(x, v, rot, cano_v, cano_rot)
         out.append((xc.numpy().astype(np.float32), np.asarray(scan.faces, np.int64)))
     return out
 
 
-#: Truncation (m) of the ``depth`` prior's fused projective distances.
-DEPTH_TRUNCATION = 0.03
-#: Invalid depth pixels at least this far (pixels) from a valid one are background (free
-#: space); nearer ones are holes in the person's depth and say nothing.
-BACKGROUND_MARGIN_PX = 4
-#: Cell (m) of the regular canonical grid on which the ``depth`` prior fuses the depth.
+#: Cell (m) of the regular canonical grid on which the ``depth`` prior's indicator is solved.
 FUSION_CELL = 0.01
+#: σ (cells) of the Gaussian that spreads the carried depth normals over the grid.
+FUSION_SMOOTHING = 1.0
+#: Margin (m) of the fusion grid around the canonical body (the FFT's solution is periodic).
+FUSION_MARGIN = 0.15
 
 
 def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
-                        hand_labels: tuple[int, ...] = (), truncation: float = DEPTH_TRUNCATION,
-                        cell: float = FUSION_CELL) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                        hand_labels: tuple[int, ...] = (), cell: float = FUSION_CELL,
+                        smoothing: float = FUSION_SMOOTHING) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The ``depth`` geometry prior's surface (RGB-D): ``frames`` train depth images, evenly
     spread over the split, fused in the canonical pose → a closed mesh (vertices (N, 3),
     faces (F, 3)), the clothed person without hands (the prior joins it with the naked body).
 
-    Volumetric fusion (Curless & Levoy 1996) through the registration, on a regular grid of
-    ``cell`` over the canonical body: each cell centre x goes forward into a frame along its
-    nearest canonical body vertex i (the inverse of :func:`canonical_scans`' carry,
-    x_p = v_i + R_i R_c,i⁻¹ (x − c_i)) and is projected into that frame's depth image.  It
-    votes there with the projective distance D − z, truncated to ±``truncation``, where it
-    lies in front of or near the observed surface, and with +``truncation`` (empty) where it
-    falls on background; farther behind the surface it does not vote (a point behind the
-    front of the body may be outside its back: counting it as inside inflates every limb).
-    A cell's value is the **median** vote — a majority on inside, as the scans prior's
-    median: a frame whose carry put the skirt elsewhere does not enter.  A cell without
-    votes is inside when it lies in an enclosed interior, a hole of its horizontal slice's
-    inside mask (the skirt's interior, behind the cloth in every view, is a hole in its
-    ring; the space under a foot or behind the back is not), else empty.  Cells whose
-    nearest body vertex is a hand's (``hand_labels``) are empty: the depth is a few pixels
-    wide there, and the training's hand samples are the registration's vertices too.  The
-    surface is the fused values' zero level (marching cubes); the prior measures true
-    distances to it (a projective distance is flat inside and no SDF for the eikonal term)."""
-    from scipy.ndimage import binary_fill_holes, distance_transform_edt
+    Each frame's point cloud (:func:`~xavatar.data.xhumans.rgbd_point_cloud`, the one training
+    reads: normals from the depth's local neighbourhood, facing the camera) is carried into the
+    canonical pose as :func:`canonical_scans` carries a scan — every point along its nearest
+    posed registration vertex, its normal turned with the same map — so the depth prior
+    starts where the scans prior and the correspondence search do.  The carried oriented
+    points of all frames bound one solid: its indicator is solved on a grid of ``cell`` over
+    the canonical body (:func:`~xavatar.ops.poisson.poisson_indicator`, Gaussian σ
+    ``smoothing`` cells) and meshed at its iso level (marching cubes).
+
+    Why Poisson and not a projective fusion (Curless & Levoy 1996, this function's first
+    form): a canonical cell carried forward along its nearest *canonical* vertex is not where
+    the backward carry puts the surface, so between the legs the skirt's back was voted empty
+    (the quick RGB-D demo's subject, y −0.3..−0.2 m: 1471 of the scans prior's 4080 inside
+    cells; Poisson 3782, with 1049 more outside them where the open hem is closed).
+
+    Points nearest a hand's vertex (``hand_labels``) are dropped and cells nearest one are
+    empty: the depth is a few pixels wide there, and the training's hand samples are the
+    registration's vertices too.  Only solids that reach within a cell of the body are kept
+    (the solution is global: stray points may close a blob of their own)."""
+    from scipy.ndimage import label
     from skimage.measure import marching_cubes
 
-    from xavatar.data.xhumans import rgbd_view
-    from xavatar.render.backproject import valid_depth
+    from xavatar.data.xhumans import rgbd_point_cloud
+    from xavatar.ops.poisson import poisson_indicator
 
     cano_v, cano_rot, picks = _vertex_frames(subject, body, frames)
-    cano_v = cano_v.numpy()
-    picks = list(picks)
-    lo, hi = cano_v.min(0) - 0.1, cano_v.max(0) + 0.1
-    axes = [np.arange(lo[c], hi[c], cell) for c in range(3)]
-    shape = tuple(len(a) for a in axes)
-    cells = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    nearest = cKDTree(cano_v).query(cells, workers=-1)[1]
-    votes = np.full((len(picks), len(cells)), np.nan, np.float32)
-    for k, (take, i, v, rot) in enumerate(picks):
-        depth, camera = rgbd_view(take, take.frames[i])
-        valid = valid_depth(depth)
-        background = distance_transform_edt(~valid) >= BACKGROUND_MARGIN_PX
-        depth = np.where(valid, depth, 0.0)
-        carry = (rot @ torch.linalg.inv(cano_rot)).numpy()  # (V, 3, 3) canonical → posed
-        v = v.numpy()
-        for chunk in np.array_split(np.arange(len(cells)), max(len(cells) // 500_000, 1)):
-            n = nearest[chunk]
-            xp = v[n] + np.einsum("nij,nj->ni", carry[n], cells[chunk] - cano_v[n])
-            uv, z = camera.project(xp)
-            px, py = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-            seen = (px >= 0) & (py >= 0) & (px < camera.width) & (py < camera.height) & (z > 0)
-            px, py = np.where(seen, px, 0), np.where(seen, py, 0)
-            d = depth[py, px] - z
-            near = seen & (depth[py, px] > 0) & (d >= -truncation)
-            votes[k, chunk[near]] = np.minimum(d[near], truncation)
-            votes[k, chunk[seen & background[py, px]]] = truncation
-    voted = np.isfinite(votes).any(0)
-    fused = np.full(len(cells), np.nan, np.float32)
-    fused[voted] = np.nanmedian(votes[:, voted], axis=0)
-    del votes
-    inside = (fused < 0).reshape(shape)
-    # y is up in the canonical pose: enclosed interiors are holes of horizontal slices
-    enclosed = np.stack([binary_fill_holes(inside[:, j]) for j in range(shape[1])], 1)
-    fused[~voted] = np.where(enclosed.reshape(-1)[~voted], -truncation, truncation)
-    fused[np.isin(body.part_labels.numpy()[nearest], hand_labels)] = truncation
-    grid = fused.reshape(shape)
-    grid[[0, -1]], grid[:, [0, -1]], grid[:, :, [0, -1]] = truncation, truncation, truncation
+    labels = body.part_labels.numpy()
+    points, normals = [], []
+    for take, i, v, rot in picks:
+        x, _, n = rgbd_point_cloud(take, take.frames[i])
+        xc, nc, nearest = _carry_to_canonical(torch.from_numpy(np.asarray(x, np.float64)), v,
+                                              rot, cano_v, cano_rot,
+                                              torch.from_numpy(np.asarray(n, np.float64)))  # fmt: skip
+        keep = ~np.isin(labels[nearest.numpy()], hand_labels)
+        points.append(xc.numpy()[keep])
+        normals.append(nc.numpy()[keep])
+    points, normals = np.concatenate(points), np.concatenate(normals)
+    cano = cano_v.numpy()
+    if len(points) == 0:
+        raise DataError(f"{subject.root}: the train depth images hold no point off the hands")
+    lo = cano.min(0) - FUSION_MARGIN
+    shape = tuple(int(np.ceil(e / cell)) + 1 for e in cano.max(0) + FUSION_MARGIN - lo)
+    chi, iso = poisson_indicator(points, normals, lo, cell, shape, smoothing)
+    grid = chi - iso  # < 0 inside
+    nodes = np.stack(np.meshgrid(*[lo[c] + cell * np.arange(shape[c]) for c in range(3)],
+                                 indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
+    distance, nearest = cKDTree(cano).query(nodes, workers=-1)
+    flat = grid.reshape(-1)  # a view
+    hand = np.isin(labels[nearest], hand_labels)
+    flat[hand] = np.abs(flat[hand])
+    solids, _ = label(grid < 0)
+    on_body = np.unique(solids.reshape(-1)[(distance < cell) & (flat < 0)])
+    stray = (solids > 0) & ~np.isin(solids, on_body)
+    grid[stray] = np.abs(grid[stray])
+    grid[[0, -1]], grid[:, [0, -1]], grid[:, :, [0, -1]] = 1.0, 1.0, 1.0
     if not (grid < 0).any():
         raise DataError(f"{subject.root}: no train depth image shows a surface where the "
                         "registrations put the body (are the cameras those of the frames?)")
