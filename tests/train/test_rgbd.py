@@ -238,8 +238,8 @@ def test_depth_prior_lies_on_the_carried_scans(tiny_subject):
     lo, hi = cano.min(0) - 0.05, cano.max(0) + 0.05
     grid = np.stack(np.meshgrid(*[np.arange(lo[c], hi[c], 0.02) for c in range(3)],
                                 indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
-    scans_inside = np.median([winding_numbers(v, f, grid) > 0.5
-                              for v, f in canonical_scans(subject, body, 4)], axis=0) > 0.5  # fmt: skip
+    carried = canonical_scans(subject, body, 4)
+    scans_inside = np.median([winding_numbers(v, f, grid) > 0.5 for v, f in carried], 0) > 0.5
     with torch.no_grad():
         fused_inside = (fused.distance(torch.from_numpy(grid).float()) < 0).numpy()
     iou = (scans_inside & fused_inside).sum() / (scans_inside | fused_inside).sum()

@@ -194,9 +194,14 @@ FUSION_SMOOTHING = 1.0
 FUSION_MARGIN = 0.15
 
 
-def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
-                        hand_labels: tuple[int, ...] = (), cell: float = FUSION_CELL,
-                        smoothing: float = FUSION_SMOOTHING) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def fused_depth_surface(
+    subject: Subject,
+    body: BodyModel,
+    frames: int = 12,
+    hand_labels: tuple[int, ...] = (),
+    cell: float = FUSION_CELL,
+    smoothing: float = FUSION_SMOOTHING,
+) -> tuple[np.ndarray, np.ndarray]:
     """The ``depth`` geometry prior's surface (RGB-D): ``frames`` train depth images, evenly
     spread over the split, fused in the canonical pose → a closed mesh (vertices (N, 3),
     faces (F, 3)), the clothed person without hands (the prior joins it with the naked body).
@@ -231,9 +236,8 @@ def fused_depth_surface(subject: Subject, body: BodyModel, frames: int = 12,
     points, normals = [], []
     for take, i, v, rot in picks:
         x, _, n = rgbd_point_cloud(take, take.frames[i])
-        xc, nc, nearest = _carry_to_canonical(torch.from_numpy(np.asarray(x, np.float64)), v,
-                                              rot, cano_v, cano_rot,
-                                              torch.from_numpy(np.asarray(n, np.float64)))  # fmt: skip
+        x, n = (torch.from_numpy(np.asarray(a, np.float64)) for a in (x, n))
+        xc, nc, nearest = _carry_to_canonical(x, v, rot, cano_v, cano_rot, n)
         keep = ~np.isin(labels[nearest.numpy()], hand_labels)
         points.append(xc.numpy()[keep])
         normals.append(nc.numpy()[keep])
