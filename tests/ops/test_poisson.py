@@ -59,3 +59,14 @@ def test_a_solid_seen_in_pieces_with_uneven_sampling_still_closes():
     at = lambda x: chi[tuple(np.round((np.asarray(x) - origin) / cell).astype(int))]  # noqa: E731
     assert at([0, 0, 0]) < iso and at([0.2, 0, 0]) < iso
     assert at([0.32, 0, 0]) > iso and at([0, 0, 0.35]) > iso and at([0, 0, -0.35]) > iso
+
+
+def test_inward_normals_turn_the_far_field_inside():
+    """What the depth prior's guard against wrong cameras reads: with inward normals the grid's
+    border lies below the iso level."""
+    rng = np.random.default_rng(3)
+    points, normals = _sphere(20_000, 0.3, np.zeros(3), rng)
+    origin, cell, shape = np.full(3, -0.5), 0.02, (51, 51, 51)
+    for sign in (1.0, -1.0):
+        chi, iso = poisson_indicator(points, sign * normals, origin, cell, shape)
+        assert np.sign(np.median(chi[0] - iso)) == sign

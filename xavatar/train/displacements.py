@@ -249,6 +249,11 @@ def fused_depth_surface(
     shape = tuple(int(np.ceil(e / cell)) + 1 for e in cano.max(0) + FUSION_MARGIN - lo)
     chi, iso = poisson_indicator(points, normals, lo, cell, shape, smoothing)
     grid = chi - iso  # < 0 inside
+    border = np.concatenate([grid[[0, -1]].ravel(), grid[:, [0, -1]].ravel(),
+                             grid[:, :, [0, -1]].ravel()])  # fmt: skip
+    if np.median(border) <= 0:  # the far field reads as inside: the normals point inward
+        raise DataError(f"{subject.root}: the train depth points' normals point into the body "
+                        "(are render/cameras.npz's extrinsics world → camera?)")
     nodes = np.stack(np.meshgrid(*[lo[c] + cell * np.arange(shape[c]) for c in range(3)],
                                  indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
     distance, nearest = cKDTree(cano).query(nodes, workers=-1)
