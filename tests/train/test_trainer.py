@@ -431,3 +431,30 @@ def test_part_skinning_lr_scale_moves_only_the_body_grid_at_zero(tiny_subject, t
         assert not torch.equal(first[0], later[0])  # the body grid learns at either scale
         parts_moved = [not torch.equal(a, b) for a, b in zip(first[1:], later[1:], strict=True)]
         assert all(parts_moved) if scale == 1.0 else not any(parts_moved)
+
+
+def test_weight_average_is_the_checkpoints_model_and_survives_a_resume(tiny_subject, tmp_path):
+    """``weight_average`` d: after step s the average moves toward the raw weights by
+    1 − min(d, (1 + s) / (10 + s)); the checkpoint's ``model`` (what animation loads) is the
+    average, ``model_raw`` the weights training goes on from, and a resume keeps both."""
+    config = small_config(train__steps=2, train__val_every=2, train__weight_average=0.5)
+    XAVATAR.fit(tiny_subject, tmp_path / "one", config, max_steps=1)
+    XAVATAR.fit(tiny_subject, tmp_path / "two", config)
+    one, two = (torch.load(tmp_path / n / "checkpoints/last.pt", weights_only=True)
+                for n in ("one", "two"))  # fmt: skip
+    names = [n for n, _ in load_run(tmp_path / "two")[0].avatar.named_parameters()]
+    decay = min(0.5, 2 / 11)  # step 1
+    moved = 0
+    for name in names:
+        expected = decay * one["model"][name] + (1 - decay) * two["model_raw"][name]
+        torch.testing.assert_close(two["model"][name], expected, rtol=1e-4, atol=1e-5)
+        moved += not torch.equal(two["model"][name], two["model_raw"][name])
+    assert moved > len(names) // 2  # the average is not the raw weights
+    loaded = dict(load_run(tmp_path / "two")[0].avatar.named_parameters())
+    assert all(torch.equal(loaded[n].detach(), two["model"][n]) for n in names)
+    # a resume from step 1 ends where the straight run does
+    XAVATAR.fit(None, tmp_path / "one", None, resume=True, max_steps=2)
+    resumed = torch.load(tmp_path / "one/checkpoints/last.pt", weights_only=True)
+    for name in names:
+        for key in ("model", "model_raw"):
+            torch.testing.assert_close(resumed[key][name], two[key][name], rtol=1e-4, atol=1e-5)

@@ -54,6 +54,11 @@ class TrainConfig:
     lr_final: float = 1.0
     """Learning-rate factor reached at the last step along a cosine from the end of the
     warm-up (1.0: constant, as X-Avatar)."""
+    weight_average: float = 0.0
+    """Decay of an exponential moving average of the networks' weights, updated after every
+    step (0: off, as X-Avatar).  The checkpoint's ``model`` — what animation reads — is then
+    the average; training goes on from the raw weights (``model_raw``).  The average's decay
+    ramps up as min(decay, (1 + step) / (10 + step)) so that early weights fade."""
     rgb_start: int = 3_000
     """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
     normal_points: int = 500

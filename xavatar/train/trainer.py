@@ -359,6 +359,8 @@ class Trainer:
         self.start_step = 0
         self.init_info = {"cached": True, "seconds": 0.0}
         self.poses: PoseOffsets | None = None
+        self.average: dict[str, Tensor] | None = None  # TrainConfig.weight_average
+        self._resumed_average: dict[str, Tensor] | None = None
 
     # ---- setup ---------------------------------------------------------------------------
     def _prior_vertices(self, body: BodyModel, subject: Subject) -> np.ndarray | None:
@@ -456,6 +458,10 @@ class Trainer:
                 self.out.mkdir(parents=True, exist_ok=True)
                 write_run_record(self.out, self.record)
         self.avatar.to(self.device)
+        if self.cfg.weight_average > 0:  # name → averaged parameter
+            source = self._resumed_average or dict(self.avatar.named_parameters())
+            self.average = {name: source[name].detach().clone().to(self.device)
+                            for name, _ in self.avatar.named_parameters()}  # fmt: skip
         priors = L.BodyPriors(body, rig=rig).to(self.device)
         self.step_module: nn.Module = TrainStep(self.avatar, priors, self.cfg)
         if self.distributed:
@@ -503,7 +509,8 @@ class Trainer:
         """Model, step and RNG states from the last checkpoint; returns the optimiser state."""
         ckpt = load_checkpoint(self.out)
         try:
-            self.avatar.load_state_dict(ckpt["model"])
+            self.avatar.load_state_dict(ckpt.get("model_raw", ckpt["model"]))
+            self._resumed_average = ckpt["model"] if "model_raw" in ckpt else None
             if self.poses is not None:
                 self.poses.load_state_dict(ckpt["poses"])
             self.start_step = int(ckpt["step"])
@@ -557,6 +564,11 @@ class Trainer:
         if c.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.avatar.parameters(), c.grad_clip)
         self.opt.step()
+        if self.average is not None:
+            decay = min(c.weight_average, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for name, p in self.avatar.named_parameters():
+                    self.average[name].lerp_(p, 1.0 - decay)
         values = {k: float(v.detach()) for k, v in terms.items()}
         return values, batch.points.shape[0] * batch.points.shape[1]
 
@@ -569,14 +581,18 @@ class Trainer:
     def save(self, step: int) -> None:
         if not self.is_main:
             return
+        model = self.avatar.state_dict()
         state = {
-            "model": self.avatar.state_dict(),
+            "model": model,
             "optimizer": self.opt.state_dict(),
             "step": step,
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": _rng_state(self.rng),
             "val_rng": _rng_state(self.val_rng),
         }
+        if self.average is not None:  # animation reads the average, training resumes raw
+            state["model_raw"] = model
+            state["model"] = {**model, **{k: v.clone() for k, v in self.average.items()}}
         if self.poses is not None:
             state["poses"] = self.poses.state_dict()
             frames = [(f.take, f.frame) for f in self.frames]
