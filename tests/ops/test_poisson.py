@@ -14,6 +14,11 @@ def _sphere(n, radius, centre, rng):
     return centre + radius * d, d
 
 
+def _at(chi, origin, cell, x):
+    """χ at the grid node nearest x (3,)."""
+    return chi[tuple(np.round((np.asarray(x) - origin) / cell).astype(int))]
+
+
 def test_splat_keeps_the_total_and_the_centre_of_mass():
     rng = np.random.default_rng(0)
     points = rng.uniform(0.2, 0.8, (500, 3))
@@ -41,7 +46,9 @@ def test_the_iso_surface_of_a_sampled_sphere_is_the_sphere(smoothing):
     assert abs(r.mean() - radius) < 0.25 * cell, r.mean()
     assert r.std() < 0.25 * cell, r.std()
     # inside is below the iso level, and the indicator is flat away from the surface
-    at = lambda x: chi[tuple(np.round((np.asarray(x) - origin) / cell).astype(int))]  # noqa: E731
+    def at(x):
+        return _at(chi, origin, cell, x)
+
     assert at(centre) < iso < at(centre + [0.5, 0, 0])
     assert abs(at(centre) - at(centre + [0.15, 0, 0])) < 0.1 * abs(at(centre) - iso)
 
@@ -56,7 +63,9 @@ def test_a_solid_seen_in_pieces_with_uneven_sampling_still_closes():
     keep = (front & (rng.uniform(size=len(points)) < 0.2)) | back
     cell, origin, shape = 0.02, np.full(3, -0.5), (51, 51, 51)
     chi, iso = poisson_indicator(points[keep], normals[keep], origin, cell, shape, 1.0)
-    at = lambda x: chi[tuple(np.round((np.asarray(x) - origin) / cell).astype(int))]  # noqa: E731
+    def at(x):
+        return _at(chi, origin, cell, x)
+
     assert at([0, 0, 0]) < iso and at([0.2, 0, 0]) < iso
     assert at([0.32, 0, 0]) > iso and at([0, 0, 0.35]) > iso and at([0, 0, -0.35]) > iso
 

@@ -14,6 +14,12 @@ a skirt between the legs — still closes into one interior.
 import numpy as np
 
 
+def _on_grid(g: np.ndarray, shape: tuple) -> np.ndarray:
+    """(N,) bool: grid coordinates g (N, 3) whose 2×2×2 node neighbourhood is on the grid."""
+    base = np.floor(g)
+    return np.all((base >= 0) & (base < np.asarray(shape) - 1), axis=1)
+
+
 def splat_trilinear(
     points: np.ndarray, values: np.ndarray, origin: np.ndarray, cell: float, shape: tuple
 ) -> np.ndarray:
@@ -21,10 +27,10 @@ def splat_trilinear(
     at origin + cell·(i, j, k)) with trilinear weights → (*shape, C).  Points whose 2×2×2 node
     neighbourhood leaves the grid are dropped."""
     g = (np.asarray(points, np.float64) - origin) / cell
-    base = np.floor(g).astype(np.int64)
-    frac = g - base
-    inside = np.all((base >= 0) & (base < np.asarray(shape) - 1), axis=1)
-    base, frac, values = base[inside], frac[inside], np.asarray(values, np.float64)[inside]
+    inside = _on_grid(g, shape)
+    base = np.floor(g[inside]).astype(np.int64)
+    frac = g[inside] - base
+    values = np.asarray(values, np.float64)[inside]
     size = int(np.prod(shape))
     out = np.zeros((values.shape[1], size))
     for corner in np.ndindex(2, 2, 2):
@@ -45,8 +51,9 @@ def poisson_indicator(
 ) -> tuple[np.ndarray, float]:
     """The indicator χ (*shape) of the solid that oriented ``points`` (N, 3) with outward unit
     ``normals`` (N, 3) bound, on the grid of :func:`splat_trilinear`, and its iso level (the
-    mean of χ at the points).  χ rises outward: χ < iso is inside.  ``smoothing`` is the
-    Gaussian's σ in cells (the filter Kazhdan et al. splat with)."""
+    mean of χ at the points on the grid; points off it are left out of both).  χ rises
+    outward: χ < iso is inside.  ``smoothing`` is the Gaussian's σ in cells (the filter
+    Kazhdan et al. splat with)."""
     from scipy.ndimage import gaussian_filter, map_coordinates
 
     field = splat_trilinear(points, normals, origin, cell, shape)
@@ -61,5 +68,7 @@ def poisson_indicator(
     spectrum /= symbol[..., : spectrum.shape[-1]]  # cos is even: rfft's half = fft's first half
     spectrum[(0,) * len(shape)] = 0.0
     chi = np.fft.irfftn(spectrum, s=shape)
-    at_points = map_coordinates(chi, ((np.asarray(points) - origin) / cell).T, order=1)
+    # the iso level over the points that were splatted (map_coordinates reads 0 off the grid)
+    g = (np.asarray(points, np.float64) - origin) / cell
+    at_points = map_coordinates(chi, g[_on_grid(g, shape)].T, order=1)
     return chi, float(at_points.mean())

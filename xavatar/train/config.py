@@ -58,7 +58,8 @@ class TrainConfig:
     """Decay of an exponential moving average of the networks' weights, updated after every
     step (0: off, as X-Avatar).  The checkpoint's ``model`` — what animation reads — is then
     the average; training goes on from the raw weights (``model_raw``).  The average's decay
-    ramps up as min(decay, (1 + step) / (10 + step)) so that early weights fade."""
+    ramps up as min(decay, (1 + step) / (10 + step)) so that early weights fade.  The
+    held-out validation during training (``val.csv``) reads the raw weights."""
     rgb_start: int = 3_000
     """Step from which the RGB loss is on (X-Avatar: epoch 3)."""
     normal_points: int = 500
