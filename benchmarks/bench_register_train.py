@@ -67,7 +67,9 @@ def main() -> None:
     ap.add_argument("--clothing-sigma-cm", type=float, help="RegisterConfig.clothing_sigma_cm")
     ap.add_argument("--name", default="register_train", help="results file name (no .json)")
     args = ap.parse_args()
-    config = RegisterConfig(clothing_sigma_cm=args.clothing_sigma_cm)
+    config = RegisterConfig()
+    if args.clothing_sigma_cm is not None:
+        config.clothing_sigma_cm = args.clothing_sigma_cm
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     settings = demo_settings(quick=True)

@@ -6,7 +6,15 @@ import torch
 import trimesh
 
 from tests.conftest import random_params
-from xavatar.fitting.fit import Fitter, ScanTarget, Stage, gmof, kabsch
+from xavatar.fitting.fit import (
+    Fitter,
+    ScanTarget,
+    Stage,
+    clothing_thickness,
+    gmof,
+    kabsch,
+    thickness_bins,
+)
 from xavatar.fitting.landmarks import fit_regressor
 from xavatar.fitting.poser import Poser
 
@@ -168,3 +176,65 @@ def test_clothing_side_residuals_use_the_small_scale(anny_body):
     # between the fingers can land on the other side)
     assert energies["in", 1.0] > 0.75 * energies["in", None], energies
     assert energies["out", None] > 0 and energies["in", None] > 0
+
+
+def test_clothing_thickness_by_hand():
+    # ring 0: four vertices (two of them loose); ring 1: three; two face/hand vertices
+    bins = np.array([0, 0, 0, 0, 1, 1, 1, -1, -1])
+    depths = np.array([
+        [1.0, 2.0, 3.0, 2.5, 1.0, 1.0, 1.0, 0.2, 2.0],
+        [1.2, 2.2, 2.8, 9.0, 1.0, 1.0, 1.0, 0.4, 2.0],
+        [0.8, 1.8, 3.2, 9.0, np.nan, 1.0, 1.0, 0.0, 2.0],
+    ])  # fmt: skip
+    t = clothing_thickness(depths, bins, loose_cm=3.0, skin_cm=1.0, min_count=2)
+    # per-vertex medians over frames: 1.0, 2.0, 3.0 (not < 3: loose), 9.0 (loose), 1.0 ...
+    assert np.isnan(t[2]) and np.isnan(t[3])  # loose: fitted one-sided
+    assert t[0] == t[1] == 1.5  # the ring's median of its tight vertices (1.0, 2.0)
+    assert (t[4:7] == 1.0).all()
+    assert t[7] == 0.0 and np.isnan(t[8])  # bare face/hand vertex; one 2 cm out is not skin
+    t = clothing_thickness(depths, bins, min_count=4)
+    assert np.isnan(t[:7]).all()  # rings with too few tight vertices stay unknown
+    assert clothing_thickness(-np.ones((1, 4)), np.zeros(4, int), min_count=1).max() == 0.0
+
+
+def test_known_thickness_centres_the_body_in_its_clothing(anny_body):
+    """A body 8 mm forward inside a uniform 1.5 cm garment (perpendicular to every limb of
+    the star pose): the one-sided clothing term pushes it further out of centre (it is still
+    inside the cloth, and the near side pulls), the thickness term pulls it back, with the
+    thickness known and with the one read from the off-centre fit itself (thin in front,
+    thick behind: the rings' medians are the garment's)."""
+    body = anny_body
+    reg, v, _ = _landmarks(body)
+    fitter = Fitter(body, Poser(body), reg, {"all": np.arange(3)})
+    faces = body.faces.numpy()
+    normals = np.asarray(trimesh.Trimesh(v, faces, process=False).vertex_normals)
+    scan = ScanTarget.from_mesh(v + 0.015 * normals, faces, 4000)
+    stage = Stage("s", ("body",), 1, scan_to_body=1.0, body_to_scan=1.0, sigma_cm=3,
+                  clothing_sigma_cm=0.5)  # fmt: skip
+    names, bone = body.bone_names, body.skinning_weights.numpy().argmax(1)
+    # torso and limbs (toes, head and neck are too bumpy for a 1.5 cm offset surface)
+    limbs = (body.part_labels.numpy() == 0) & np.array(
+        [not names[b].startswith(("head", "toe", "foot", "neck", "jaw", "eye")) for b in bone]
+    )
+    off = torch.from_numpy(v).float() + torch.tensor([0.0, 0.0, 0.008])
+    depth = fitter.clothing_depth(off, scan)
+    t = clothing_thickness(depth[None], thickness_bins(body))
+    known = limbs & np.isfinite(t)
+    assert known.sum() > 0.9 * limbs.sum()
+    assert np.nanstd(depth[limbs]) > 0.5  # the raw depths: 0.7 cm in front … 2.3 behind
+    assert abs(np.median(t[known]) - 1.5) < 0.15  # measured 1.45
+
+    def pull(thickness) -> float:
+        """dE/dz at the off-centre body (> 0: back towards the centre)."""
+        given = None if thickness is None else torch.from_numpy(thickness).float()
+        fitter.clothing_thickness = given
+        fitter._refresh = True
+        shift = torch.zeros(3, requires_grad=True)
+        fitter.surface_energy((off + shift)[None], [scan], stage, 3.0).backward()
+        return float(shift.grad[2])
+
+    one_sided = pull(None)
+    read = pull(np.where(limbs, t, np.nan))
+    known_t = pull(np.where(limbs, 1.5, np.nan))
+    # measured: −45.8, +16.3, +50.9
+    assert one_sided < 0 < read < known_t, (one_sided, read, known_t)

@@ -22,7 +22,8 @@ from xavatar.register.pipeline import register_subject
 
 TINY = RegisterConfig(views=4, image_height=240, iterations=0.4, warm_iterations=0.5,
                       shape_frames=2, shape_rounds=2, surface_samples=1500,
-                      surface_landmark_weight=1.0)  # fmt: skip
+                      surface_landmark_weight=1.0, recalibrate_frames=0)  # fmt: skip
+# (recalibration from fits this short would learn their errors: tested on its own below)
 #: Structure-only runs (layout, colours, the SMPL-X path): the least work running every stage.
 SMOKE = RegisterConfig(views=3, image_height=160, iterations=0.1, warm_iterations=1.0,
                        shape_frames=1, shape_rounds=1, surface_samples=500)  # fmt: skip
@@ -80,7 +81,11 @@ def test_register_recovers_the_true_registration(registered):
     frame = rep["frames"][0]
     assert frame["landmarks"]["body"] >= 18 and frame["reprojection_px"] < 1.0
     stages = [s["stage"] for s in frame["stages"]]
-    assert stages == ["global", "body", "surface", "finger_search", "hands", "face"], stages
+    fitted = ["global", "body", "surface", "finger_search", "hands", "face"]
+    # the first frame is fitted again once the clothing thickness is known
+    again = ["surface_in_clothing", "hands_in_clothing", "face_in_clothing", "refit_in_clothing"]
+    assert stages == fitted + again, stages
+    assert [s["stage"] for s in rep["frames"][1]["stages"]] == fitted
     for key in ("seconds_render", "seconds_detect", "seconds_fit", "landmark_error_mm"):
         assert key in frame
     assert report["seconds_per_frame"] > 0

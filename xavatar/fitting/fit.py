@@ -230,6 +230,9 @@ class Fitter:
         self.hand_vertices = {side: (self.part_of == part).nonzero().flatten()
                               for side, part in (("left_hand", 2), ("right_hand", 3))}  # fmt: skip
         self.hand_margin = 0.05  # metres around a fitted hand's box (a straight finger's reach)
+        #: (V,) cm: how far inside the scan each body vertex is fitted (tight clothing's
+        #: thickness; NaN: unknown or loose, fitted one-sided) — see :func:`clothing_thickness`
+        self.clothing_thickness: Tensor | None = None
         self._hand_pairs: dict[int, list] = {}
 
     # ---- the pieces of the energy ---------------------------------------------------------
@@ -264,12 +267,12 @@ class Fitter:
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
                 r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0  # > 0: body outside the scan
-                rho = self._one_sided(r, r < 0, sigma, stage.clothing_sigma_cm)
+                rho = self._surface_rho(-r, m_idx, sigma, stage.clothing_sigma_cm)
                 total = total + stage.body_to_scan * self._per_part(rho, m_idx)
             if stage.scan_to_body > 0 and len(s_idx):
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
                 r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0  # > 0: scan outside the body
-                rho = self._one_sided(r, r > 0, sigma, stage.clothing_sigma_cm)
+                rho = self._surface_rho(r, s_vi, sigma, stage.clothing_sigma_cm)
                 total = total + stage.scan_to_body * self._per_part(rho, s_vi)
             if stage.hand_surface > 0:
                 if self._refresh or b not in self._hand_pairs:
@@ -303,12 +306,43 @@ class Fitter:
             out.append((s_pts, torch.from_numpy(b_in[nearest_b]), hand, s_pts[nearest_s]))
         return out
 
-    @staticmethod
-    def _one_sided(r: Tensor, clothing: Tensor, sigma: float, clothing_sigma: float | None):
-        """GMoF of residuals r (cm) with scale ``clothing_sigma`` where ``clothing``."""
+    def _surface_rho(self, outward: Tensor, vertex: Tensor, sigma: float,
+                     clothing_sigma: float | None) -> Tensor:  # fmt: skip
+        """ρ of point-to-plane residuals ``outward`` (cm, > 0 where the scan lies outside the
+        body) at body vertices ``vertex``.
+
+        Without :attr:`clothing_thickness`: GMoF with scale ``clothing_sigma`` on the clothing
+        side (outward > 0) and ``sigma`` on the other.  With it, where a vertex's thickness
+        t is known the body is fitted t inside the scan, both ways at ``sigma`` (the pull of
+        the clothing all round a limb centres it in its sleeve); where it is not (loose
+        clothing, no scan near) as without."""
         if clothing_sigma is None:
-            return gmof(r * r, sigma)
-        return torch.where(clothing, gmof(r * r, clothing_sigma), gmof(r * r, sigma))
+            one_sided = gmof(outward.square(), sigma)
+        else:
+            one_sided = torch.where(outward > 0, gmof(outward.square(), clothing_sigma),
+                                    gmof(outward.square(), sigma))  # fmt: skip
+        if self.clothing_thickness is None:
+            return one_sided
+        t = self.clothing_thickness.to(outward)[vertex]
+        known = torch.isfinite(t)
+        centred = gmof((outward - t.nan_to_num()).square(), sigma)
+        return torch.where(known, centred, one_sided)
+
+    def clothing_depth(
+        self, vertices: Tensor, scan: ScanTarget, max_depth: float = 0.05
+    ) -> np.ndarray:
+        """(V,) how far (cm) the scan lies outside each posed body vertex (V, 3) along the
+        scan's normal, NaN where no scan point with an agreeing normal is within
+        ``max_depth`` (m) — the input of :func:`clothing_thickness`."""
+        v = vertices.detach().reshape(-1, 3)
+        n = vertex_normals(v[None], self.faces)[0].numpy()
+        vd = v.numpy().astype(np.float64)
+        dist, q = scan.tree.query(vd, distance_upper_bound=max_depth)
+        ok = np.isfinite(dist)
+        ok[ok] &= np.einsum("ij,ij->i", n[ok], scan.normals[q[ok]]) > 0.5
+        depth = np.full(len(vd), np.nan)
+        depth[ok] = np.einsum("ij,ij->i", scan.points[q[ok]] - vd[ok], scan.normals[q[ok]]) * 100
+        return depth
 
     def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
         """Mean of per-pair values within each body part (body, face, each hand), summed: a
@@ -631,3 +665,64 @@ def _bone_segments(body: BodyModel):
     carried = weights[idx] > 0.05  # (N, J)
     allowed = (carried.float() @ neighbours.float()) > 0  # (N, S)
     return ja, jb, radius, allowed, idx
+
+
+def thickness_bins(body: BodyModel, width: float = 0.03, min_length: float = 0.04) -> np.ndarray:
+    """(V,) ring of each body-part vertex for :func:`clothing_thickness`: the canonical
+    skeleton segment (parent joint → joint, at least ``min_length`` m) nearest to it and its
+    ``width`` (m) slice along that segment; −1 for face and hand vertices.  A garment's
+    thickness changes along a limb (a sleeve ends at the forearm) far more than around it,
+    and a ring by nearest segment goes all round (by dominant bone it would not: the front of
+    the chest is skinned to other bones than the back)."""
+    v = body.canonical_vertices.detach().cpu().numpy().astype(np.float64)
+    joints = body.canonical_joints.detach().cpu().numpy().astype(np.float64)
+    on_body = np.flatnonzero(body.part_labels.detach().cpu().numpy() == 0)
+    parents = np.asarray(body.parents)
+    child = np.flatnonzero(parents >= 0)
+    a, b = joints[parents[child]], joints[child]
+    keep = np.linalg.norm(b - a, axis=1) >= min_length
+    a, b = a[keep], b[keep]
+    ab = b - a
+    length = np.linalg.norm(ab, axis=1)
+    p = v[on_body]
+    s = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / length**2, 0.0, 1.0)  # (N, S)
+    dist = np.linalg.norm(p[:, None] - (a[None] + s[..., None] * ab[None]), axis=-1)
+    seg = dist.argmin(1)
+    slices = np.ceil(length / width).astype(np.int64) + 1
+    offset = np.concatenate([[0], np.cumsum(slices)[:-1]])
+    along = np.floor(s[np.arange(len(p)), seg] * length[seg] / width).astype(np.int64)
+    bins = np.full(len(v), -1, np.int64)
+    bins[on_body] = offset[seg] + along
+    return bins
+
+
+def clothing_thickness(
+    depths: np.ndarray, bins: np.ndarray, loose_cm: float = 4.0, skin_cm: float = 1.0,
+    min_count: int = 8,
+) -> np.ndarray:  # fmt: skip
+    """Tight clothing's thickness (V,) cm from per-frame :meth:`Fitter.clothing_depth` (F, V).
+
+    Per vertex the median depth over the frames; a vertex deeper than ``loose_cm`` (a skirt
+    away from the legs) or never matched is NaN (fitted one-sided).  The others take the
+    median of their ring (:func:`thickness_bins`, at least ``min_count`` tight vertices):
+    a body fitted off-centre in a sleeve reads thin on one side and thick on the other, and
+    the ring's median is the sleeve's thickness on both, so the next fit is pulled back to the
+    centre.  Face and hand vertices (bin −1) are 0 where their own depth is within
+    ``skin_cm``, else NaN.  Never negative: the body is never fitted outside the scan."""
+    import warnings
+
+    with warnings.catch_warnings():  # all-NaN columns: never matched
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = np.nanmedian(np.atleast_2d(depths), axis=0)
+    t = np.full(d.shape, np.nan)
+    tight = np.isfinite(d) & (d < loose_cm)
+    bare = (bins < 0) & tight & (np.abs(d) < skin_cm)
+    t[bare] = 0.0
+    ring = tight & (bins >= 0)
+    ids, inverse = np.unique(bins[ring], return_inverse=True)
+    members = np.flatnonzero(ring)
+    for k in range(len(ids)):
+        sel = members[inverse == k]
+        if len(sel) >= min_count:
+            t[sel] = np.median(d[sel])
+    return np.clip(t, 0.0, None)

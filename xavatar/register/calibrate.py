@@ -81,3 +81,59 @@ def calibrate_landmarks(
     report = {"missing": missing, "located": located.report,
               "residual_mm": round(float(reg.residual[found].mean() * 1000), 3)}  # fmt: skip
     return reg, report
+
+
+def recalibrate_landmarks(
+    body: BodyModel,
+    regressor: LandmarkRegressor,
+    located: list[np.ndarray],
+    bone_transforms: torch.Tensor,
+    shape: torch.Tensor | None = None,
+    min_frames: int = 2,
+) -> tuple[LandmarkRegressor, dict]:
+    """The landmark definitions re-made from a subject's own fitted frames.
+
+    The canonical calibration is made on renders of the bare body in the star pose; on a
+    clothed person in other poses the detector's hip or shoulder sits centimetres from there
+    (a skirt moves the hips), the same way in every frame, and that bias pulls every fit.  As
+    MoSh estimates marker offsets from the fits themselves: each frame's triangulated
+    landmarks ``located`` (B × (L, 3), NaN = not found) are carried back to the canonical pose
+    with the inverse blended transform of the landmark's nearest canonical vertex under that
+    frame's fit (``bone_transforms`` (B, J, 4, 4), canonical → posed), the per-landmark median
+    over the frames is the new canonical point, and the regressor is fitted to it again.
+    Landmarks seen in fewer than ``min_frames`` frames, and uncalibrated ones, keep their
+    rows.  → (regressor, report with the mean shift of the definitions in mm)."""
+    from scipy.spatial import cKDTree
+
+    with torch.no_grad():
+        cano = body.canonical(shape)
+        now = regressor(cano.vertices, cano.joints)[0].cpu().numpy().astype(np.float64)
+    vertices = cano.vertices[0].cpu().numpy().astype(np.float64)
+    joints = cano.joints[0].cpu().numpy().astype(np.float64)
+    _, nearest = cKDTree(vertices).query(now)
+    weights = body.skinning_weights.detach().cpu().numpy().astype(np.float64)[nearest]  # (L, J)
+    transforms = bone_transforms.detach().cpu().numpy().astype(np.float64)
+    carried = []
+    for points, g in zip(located, transforms, strict=True):
+        blend = np.einsum("lj,jab->lab", weights, g)  # (L, 4, 4)
+        found = np.isfinite(points).all(1)
+        p = np.concatenate([np.nan_to_num(points), np.ones((len(points), 1))], 1)
+        c = np.einsum("lab,lb->la", np.linalg.inv(blend), p)[:, :3]
+        c[~found] = np.nan
+        carried.append(c)
+    stack = np.stack(carried)
+    seen = np.isfinite(stack).all(2).sum(0) >= min_frames
+    keep = seen & (regressor.weight.sum(1) > 0).cpu().numpy()
+    median = np.where(keep[:, None], np.nanmedian(np.where(keep[None, :, None], stack, 0.0),
+                                                  axis=0), now)  # fmt: skip
+    fitted = fit_regressor(regressor.names, median, vertices, joints)
+    k = torch.from_numpy(keep)[:, None]
+    new = LandmarkRegressor(regressor.names, torch.where(k, fitted.index, regressor.index),
+                            torch.where(k, fitted.weight, regressor.weight),
+                            np.where(keep, fitted.residual, regressor.residual))  # fmt: skip
+    shift = np.linalg.norm(median - now, axis=1)[keep] * 1000
+    report = {"frames": len(located), "landmarks": int(keep.sum()),
+              "shift_mm_mean": round(float(shift.mean()), 2) if len(shift) else None,
+              "shift_mm_median": round(float(np.median(shift)), 2) if len(shift) else None,
+              }  # fmt: skip
+    return new, report

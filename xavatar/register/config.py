@@ -43,7 +43,7 @@ class RegisterConfig:
     (measured at the true shape, minimal subject: body / face vertex error 6.6 / 4.2 mm at
     1.0, 4.1 / 2.2 at 0.1; the skirt subject's body joints 13.2 → 14.4 mm, face landmarks
     6.5 → 3.1 mm)."""
-    clothing_sigma_cm: float | None = None
+    clothing_sigma_cm: float | None = 0.5
     """Robust scale (cm) of the per-frame surface residuals on the clothing side (scan
     outside the body); None: the stage's own scale both ways.  Clothing then stops pulling
     the body outwards.  Measured (4 frames, true shape): on the skirt-and-shirt subject
@@ -51,6 +51,14 @@ class RegisterConfig:
     it and stay at 4.7 mm with 0.5; from the usual start 15.4 → 12.3 mm.  On bare skin it
     costs: minimal subject 4.1 → 5.6 mm (the landmarks' bias then pulls the body inwards
     unopposed).  Off by default; try 0.5 for clothed scans."""
+    clothing_thickness: bool = True
+    """Fit the body a tight garment's thickness inside the scan (estimated over the frames
+    fitted so far, per ring of each limb) instead of pulling it out to the cloth; loose
+    clothing stays one-sided at ``clothing_sigma_cm``."""
+    recalibrate_frames: int = 8
+    """Re-make the landmark definitions from this many fitted frames of the subject (the
+    first of its first take) before registering every frame (0: keep the canonical
+    calibration); see :func:`~xavatar.register.calibrate.recalibrate_landmarks`."""
     hand_surface: float = 2.0
     """Weight of the hand-region Chamfer term in the hands and face stages (0: off)."""
     surface_samples: int = 6000

@@ -40,7 +40,14 @@ from xavatar.data.xhumans import (
     write_scan_pkl,
 )
 from xavatar.errors import DataError, RegistrationError
-from xavatar.fitting.fit import FitState, Fitter, ScanTarget, Stage
+from xavatar.fitting.fit import (
+    FitState,
+    Fitter,
+    ScanTarget,
+    Stage,
+    clothing_thickness,
+    thickness_bins,
+)
 from xavatar.fitting.hands import finger_chains, search_finger_curls
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
@@ -236,6 +243,9 @@ class Registrar:
         self.shape = body.subject_shape[0].detach().clone()
         self.fingers = finger_chains(body) if config.finger_search else {}
         self._build(self.shape)
+        #: per-frame clothing depths (V,) of the frames fitted so far (clothing_thickness)
+        self._depths: list[np.ndarray] = []
+        self._bins = thickness_bins(body) if config.clothing_thickness else None
 
     def _build(self, shape: torch.Tensor) -> None:
         step = 0.05 if self.body.name == "anny" else 1.0
@@ -304,6 +314,7 @@ class Registrar:
         """Register one scan; ``previous`` (the last frame's fit) is the starting point."""
         start = time.perf_counter()
         located = self.locate(vertices, faces, colors)
+        self.last_located = located
         targets, conf = self._targets([located])
         self._require_body([located], "frame's")
         scan = ScanTarget.from_mesh(vertices, faces, self.config.surface_samples)
@@ -330,6 +341,8 @@ class Registrar:
                         "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
         state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
         log += late
+        if c.clothing_thickness:
+            state, log = self._fit_in_clothing(state, stages, targets, conf, scan, log)
         with torch.no_grad():
             v, j = self.fitter.pose(state)
             lm = self.regressor(v, j)[0].numpy()
@@ -342,6 +355,48 @@ class Registrar:
             "seconds": round(time.perf_counter() - start, 3),
         }
         return state, report
+
+    def _fit_in_clothing(self, state, stages, targets, conf, scan, log):
+        """Add this frame's clothing depths to the thickness estimate; the first frame, fitted
+        without one, is fitted again with it (see :func:`clothing_thickness`)."""
+        first = self.fitter.clothing_thickness is None
+        for repeat in range(2 if first else 1):
+            with torch.no_grad():
+                v, _ = self.fitter.pose(state)
+            self._depths.append(self.fitter.clothing_depth(v[0], scan))
+            if first and repeat == 1:
+                self._depths.pop(0)  # the fit without a thickness: off-centre
+            t = clothing_thickness(np.stack(self._depths), self._bins)
+            self.fitter.clothing_thickness = torch.from_numpy(t).float()
+            if first and repeat == 0:
+                t_refit = time.perf_counter()
+                surface = [s for s in stages if s.scan_to_body > 0]
+                state, again = self.fitter.run(state, surface, targets, conf, [scan])
+                log += [{**e, "stage": e["stage"] + "_in_clothing"} for e in again]
+                log.append({"stage": "refit_in_clothing",
+                            "seconds": round(time.perf_counter() - t_refit, 3)})  # fmt: skip
+        return state, log
+
+    def recalibrate(self, scans: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> dict:
+        """Re-make the landmark definitions from this subject's own fits of ``scans``
+        (consecutive frames, each started from the previous one; see
+        :func:`~xavatar.register.calibrate.recalibrate_landmarks`), then start the per-frame
+        fits afresh → report."""
+        from xavatar.register.calibrate import recalibrate_landmarks
+
+        start = time.perf_counter()
+        previous, located, transforms = None, [], []
+        for v, f, c in scans:
+            previous, _ = self.fit_frame(v, f, c, previous)
+            located.append(self.last_located.points)
+            with torch.no_grad():
+                transforms.append(self.body(self.params(previous)).bone_transforms)
+        self.regressor, report = recalibrate_landmarks(
+            self.body, self.regressor, located, torch.cat(transforms), self.shape
+        )
+        self._build(self.shape)  # the fitter reads the new definitions; no thickness yet
+        self._depths = []
+        return {**report, "seconds": round(time.perf_counter() - start, 2)}
 
     def params(self, state: FitState):
         p = self.poser.params_of(state.rotations, state.transl, state.expression)
@@ -452,6 +507,13 @@ def register_subject(
     registrar = Registrar(model, detector, regressor, config)
     start = time.perf_counter()
     shape_report = registrar.estimate_shape(scans)
+    recal_report = None
+    if config.recalibrate_frames > 0:  # the first frames of the first take, in order
+        t0 = takes[0]
+        first = [_load_scan(t0, f) for f in t0.frames[: config.recalibrate_frames]]
+        recal_report = registrar.recalibrate(
+            [(s.vertices.astype(np.float64), s.faces, c) for s, c in first]
+        )
     out.mkdir(parents=True, exist_ok=True)
     sub = "ANNY" if body == "anny" else "SMPLX"
     shaped = create_body_model(body, body_model_dir, shape=registrar.shape, **kwargs)
@@ -487,7 +549,8 @@ def register_subject(
     report = {
         "body_model": body, "detector": detector.name, "config": asdict(config),
         "input": str(data), "shape_from": None if shape_from is None else str(shape_from),
-        "calibration": calibration, "shape": shape_report, "frames": frames_report,
+        "calibration": calibration, "shape": shape_report, "recalibration": recal_report,
+        "frames": frames_report,
         "seconds": round(seconds, 2),
         "seconds_per_frame": round(sum(fr["seconds"] for fr in frames_report)
                                    / max(len(frames_report), 1), 3),
