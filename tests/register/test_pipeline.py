@@ -161,6 +161,8 @@ def test_plain_mesh_folders_are_registered_with_their_colours(minimal_subject, t
     subject = Subject.open(dst)
     (mine,) = subject.all_takes("train")
     assert mine.frames == [1, 2] and report["frames"][1]["source"].endswith("scan_001.ply")
+    # the landmark definitions were re-made from the take's first fits (both frames)
+    assert report["recalibration"]["frames"] == 2 and report["recalibration"]["landmarks"] > 0
     for f, rgb in zip(mine.frames, colours, strict=True):
         scan = read_scan_pkl(mine.mesh_file(f))
         assert np.array_equal(mine.scan_colors(f, scan), rgb)  # colours survive exactly

@@ -45,20 +45,29 @@ class RegisterConfig:
     6.5 → 3.1 mm)."""
     clothing_sigma_cm: float | None = 0.5
     """Robust scale (cm) of the per-frame surface residuals on the clothing side (scan
-    outside the body); None: the stage's own scale both ways.  Clothing then stops pulling
-    the body outwards.  Measured (4 frames, true shape): on the skirt-and-shirt subject
-    started at the true pose the surface stages drift to 10.3 mm body-vertex error without
-    it and stay at 4.7 mm with 0.5; from the usual start 15.4 → 12.3 mm.  On bare skin it
-    costs: minimal subject 4.1 → 5.6 mm (the landmarks' bias then pulls the body inwards
-    unopposed).  Off by default; try 0.5 for clothed scans."""
+    outside the body) where the clothing's thickness is not known (loose clothing such as a
+    skirt away from the legs, or every vertex with ``clothing_thickness`` off); None: the
+    stage's own scale both ways.  Clothing then stops pulling the body outwards.  Measured
+    (skirt-and-shirt subject, 4 frames, true shape, from the true pose, surface stages only):
+    10.3 mm body-vertex error without it, 4.7 mm with 0.5.  Alone it leaves the body free to
+    float inside a tight garment (from the usual start 15.4 → 12.3 mm; on bare skin,
+    minimal subject, 4.1 → 5.6 mm); with ``clothing_thickness`` it only acts on loose
+    clothing."""
     clothing_thickness: bool = True
-    """Fit the body a tight garment's thickness inside the scan (estimated over the frames
-    fitted so far, per ring of each limb) instead of pulling it out to the cloth; loose
-    clothing stays one-sided at ``clothing_sigma_cm``."""
+    """Fit the body a tight garment's thickness inside the scan instead of pulling it out to
+    the cloth (:func:`~xavatar.fitting.fit.clothing_thickness`: the median depth of the
+    scan outside the body over the frames fitted so far, per ring round each limb; the
+    first frame is fitted again once it is known); clothing more than 4 cm out stays
+    one-sided at ``clothing_sigma_cm``.  Measured on the quick demo's subject (shirt 2.5 cm,
+    trousers 1.3 cm, skirt), 8 frames of a train take: body-vertex error 12.6 → 5.8 mm,
+    frame-to-frame change 5.3 → 2.9 mm."""
     recalibrate_frames: int = 8
     """Re-make the landmark definitions from this many fitted frames of the subject (the
     first of its first take) before registering every frame (0: keep the canonical
-    calibration); see :func:`~xavatar.register.calibrate.recalibrate_landmarks`."""
+    calibration); see :func:`~xavatar.register.calibrate.recalibrate_landmarks`.  Measured
+    as above with the clothing thickness: body 5.9 → 4.9 mm, face 2.2 → 1.1 mm.  The
+    fits it learns from must be good: at the test suite's few iterations it learns their
+    errors."""
     hand_surface: float = 2.0
     """Weight of the hand-region Chamfer term in the hands and face stages (0: off)."""
     surface_samples: int = 6000
