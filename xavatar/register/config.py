@@ -65,7 +65,8 @@ class RegisterConfig:
     """Re-make the landmark definitions from this many fitted frames of the subject (the
     first of its first take) before registering every frame (0: keep the canonical
     calibration); see :func:`~xavatar.register.calibrate.recalibrate_landmarks`.  Measured
-    as above with the clothing thickness: body 5.9 → 4.9 mm, face 2.2 → 1.1 mm.  The
+    as above with the clothing thickness: body 5.9 → 4.9 mm, head 2.2 → 1.1 mm (8 frames; 60
+    frames: head 3.6 → 1.8 mm with the thickness, docs/registration.md).  The
     fits it learns from must be good: at the test suite's few iterations it learns their
     errors."""
     hand_surface: float = 2.0
