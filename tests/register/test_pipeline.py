@@ -22,8 +22,10 @@ from xavatar.register.pipeline import register_subject
 
 TINY = RegisterConfig(views=4, image_height=240, iterations=0.4, warm_iterations=0.5,
                       shape_frames=2, shape_rounds=2, surface_samples=1500,
-                      surface_landmark_weight=1.0, recalibrate_frames=0)  # fmt: skip
-# (recalibration from fits this short would learn their errors: tested on its own below)
+                      surface_landmark_weight=1.0, face_landmark_weight=3.0,
+                      recalibrate_frames=0)  # fmt: skip
+# (the projecting detector's landmarks are exact, so they keep the weights of a detector
+# without bias; recalibration from fits this short would learn their errors: tested on its own)
 #: Structure-only runs (layout, colours, the SMPL-X path): the least work running every stage.
 SMOKE = RegisterConfig(views=3, image_height=160, iterations=0.1, warm_iterations=1.0,
                        shape_frames=1, shape_rounds=1, surface_samples=500)  # fmt: skip

@@ -37,6 +37,12 @@ class RegisterConfig:
     there the scan around the hand knows the fingers better than the detector (measured on
     the minimal synthetic subject: hand vertex error 14.9 / 13.4 mm at 3.0, 7.3 / 8.9 at 0.5
     with the hand Chamfer below)."""
+    face_landmark_weight: float = 0.1
+    """Weight of the face landmarks in the face stage (before ``surface_landmark_weight``;
+    body landmarks: 1).  Low: on the face the scan knows the expression better than the
+    detector's face mesh.  Measured (quick demo subject, 8 frames of a train take, clothing
+    thickness on): face vertex error 3.94 / 2.00 / 1.02 / 0.65 mm (after a rigid alignment
+    1.57 / 0.99 / 0.69 / 0.55) at 10 / 3 / 1 / 0.1."""
     surface_landmark_weight: float = 0.1
     """Scale of the landmark weights in the per-frame stages that also fit the scan (surface,
     hands, face).  Low: where the scan is skin it knows the pose better than the detector

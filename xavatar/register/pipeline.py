@@ -70,6 +70,7 @@ def _stages(
     hand_surface: float = 0.0,
     surface_landmarks: float = 1.0,
     clothing_sigma_cm: float | None = None,
+    face_landmark_weight: float = 3.0,
 ) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
@@ -77,7 +78,8 @@ def _stages(
     ``hand_surface``: the hand-region Chamfer weight there (see :class:`Stage`);
     ``surface_landmarks``: scale of every landmark weight in the stages that also fit the scan
     (see :attr:`RegisterConfig.surface_landmark_weight`); ``clothing_sigma_cm``: their
-    clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`)."""
+    clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`); ``face_landmark_weight``:
+    the face landmarks' weight in the face stage (before ``surface_landmarks``)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
@@ -102,7 +104,7 @@ def _stages(
               body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2,
               pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
-              0.01, weak({**late, "face": 3.0}), hand_surface=hand_surface,
+              0.01, weak({**late, "face": face_landmark_weight}), hand_surface=hand_surface,
               scan_to_body=2.0, body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm,
               sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, expression_prior=1e-2),
     ]  # fmt: skip
@@ -327,7 +329,7 @@ class Registrar:
             scale *= self.config.warm_iterations
         c = self.config
         stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
-                         c.clothing_sigma_cm)  # fmt: skip
+                         c.clothing_sigma_cm, c.face_landmark_weight)  # fmt: skip
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:
