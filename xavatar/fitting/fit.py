@@ -133,6 +133,18 @@ class ScanTarget:
         return ScanTarget(np.asarray(vertices, np.float64), normals, np.sort(pick))
 
 
+def _body_to_scan_pairs(
+    vertices: np.ndarray, normals: np.ndarray, scan: "ScanTarget", max_distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each body vertex (V, 3) with unit normal (V, 3) → its closest scan point within
+    ``max_distance`` (m) whose normal agrees (cos > 0.5): (vertex indices (M,), scan point
+    indices (M,))."""
+    dist, q = scan.tree.query(vertices, distance_upper_bound=max_distance)
+    ok = np.isfinite(dist)
+    ok[ok] &= np.einsum("ij,ij->i", normals[ok], scan.normals[q[ok]]) > 0.5
+    return np.flatnonzero(ok), q[ok]
+
+
 def box_around(points: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) corners (3,) of the axis-aligned box of points (N, 3) grown by ``margin``."""
     return points.min(0) - margin, points.max(0) + margin
@@ -335,13 +347,11 @@ class Fitter:
         scan's normal, NaN where no scan point with an agreeing normal is within
         ``max_depth`` (m) — the input of :func:`clothing_thickness`."""
         v = vertices.detach().reshape(-1, 3)
-        n = vertex_normals(v[None], self.faces)[0].numpy()
         vd = v.numpy().astype(np.float64)
-        dist, q = scan.tree.query(vd, distance_upper_bound=max_depth)
-        ok = np.isfinite(dist)
-        ok[ok] &= np.einsum("ij,ij->i", n[ok], scan.normals[q[ok]]) > 0.5
+        n = vertex_normals(v[None], self.faces)[0].numpy()
+        idx, q = _body_to_scan_pairs(vd, n, scan, max_depth)
         depth = np.full(len(vd), np.nan)
-        depth[ok] = np.einsum("ij,ij->i", scan.points[q[ok]] - vd[ok], scan.normals[q[ok]]) * 100
+        depth[idx] = np.einsum("ij,ij->i", scan.points[q] - vd[idx], scan.normals[q]) * 100
         return depth
 
     def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
@@ -359,10 +369,8 @@ class Fitter:
         """Closest-point pairs with compatible normals, both ways: body vertex → scan point
         and scan sample → body vertex (index arrays)."""
         vd, nd = v.numpy().astype(np.float64), n.numpy()
-        dist, q = scan.tree.query(vd, distance_upper_bound=self.max_match)
-        ok = np.isfinite(dist)
-        ok[ok] &= np.einsum("ij,ij->i", nd[ok], scan.normals[q[ok]]) > 0.5
-        m2s = (torch.from_numpy(np.flatnonzero(ok)), q[ok])
+        idx, q = _body_to_scan_pairs(vd, nd, scan, self.max_match)
+        m2s = (torch.from_numpy(idx), q)
         s = scan.points[scan.samples]
         dist, vi = cKDTree(vd).query(s, distance_upper_bound=self.max_match)
         ok = np.isfinite(dist)

@@ -248,6 +248,8 @@ class Registrar:
         #: per-frame clothing depths (V,) of the frames fitted so far (clothing_thickness)
         self._depths: list[np.ndarray] = []
         self._bins = thickness_bins(body) if config.clothing_thickness else None
+        #: the last fitted frame's landmarks (what :meth:`recalibrate` learns from)
+        self.last_located: Located | None = None
 
     def _build(self, shape: torch.Tensor) -> None:
         step = 0.05 if self.body.name == "anny" else 1.0
@@ -360,24 +362,28 @@ class Registrar:
 
     def _fit_in_clothing(self, state, stages, targets, conf, scan, log):
         """Add this frame's clothing depths to the thickness estimate; the first frame, fitted
-        without one, is fitted again with it (see :func:`clothing_thickness`)."""
+        without one, is fitted again with it and its depths replaced by the refit's (see
+        :func:`clothing_thickness`)."""
         first = self.fitter.clothing_thickness is None
-        for repeat in range(2 if first else 1):
-            with torch.no_grad():
-                v, _ = self.fitter.pose(state)
-            self._depths.append(self.fitter.clothing_depth(v[0], scan))
-            if first and repeat == 1:
-                self._depths.pop(0)  # the fit without a thickness: off-centre
-            t = clothing_thickness(np.stack(self._depths), self._bins)
-            self.fitter.clothing_thickness = torch.from_numpy(t).float()
-            if first and repeat == 0:
-                t_refit = time.perf_counter()
-                surface = [s for s in stages if s.scan_to_body > 0]
-                state, again = self.fitter.run(state, surface, targets, conf, [scan])
-                log += [{**e, "stage": e["stage"] + "_in_clothing"} for e in again]
-                log.append({"stage": "refit_in_clothing",
-                            "seconds": round(time.perf_counter() - t_refit, 3)})  # fmt: skip
+        self._add_depths(state, scan)
+        if first:
+            t_refit = time.perf_counter()
+            surface = [s for s in stages if s.scan_to_body > 0]
+            state, again = self.fitter.run(state, surface, targets, conf, [scan])
+            log += [{**e, "stage": e["stage"] + "_in_clothing"} for e in again]
+            log.append({"stage": "refit_in_clothing",
+                        "seconds": round(time.perf_counter() - t_refit, 3)})  # fmt: skip
+            self._depths.pop()  # the fit without a thickness: off-centre
+            self._add_depths(state, scan)
         return state, log
+
+    def _add_depths(self, state: FitState, scan: ScanTarget) -> None:
+        """Record the fitted body's clothing depths and update the fitter's thickness."""
+        with torch.no_grad():
+            v, _ = self.fitter.pose(state)
+        self._depths.append(self.fitter.clothing_depth(v[0], scan))
+        t = clothing_thickness(np.stack(self._depths), self._bins)
+        self.fitter.clothing_thickness = torch.from_numpy(t).float()
 
     def recalibrate(self, scans: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> dict:
         """Re-make the landmark definitions from this subject's own fits of ``scans``
