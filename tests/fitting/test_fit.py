@@ -238,3 +238,38 @@ def test_known_thickness_centres_the_body_in_its_clothing(anny_body):
     known_t = pull(np.where(limbs, 1.5, np.nan))
     # measured: −45.8, +16.3, +50.9
     assert one_sided < 0 < read < known_t, (one_sided, read, known_t)
+
+
+def test_face_stage_recovers_a_known_expression(anny_body):
+    """The face at the true pose with a 0.4 smile, scanned: the face stage (expression free,
+    face-region Chamfer) recovers the smile.  Without the expression's metre scaling L-BFGS
+    left it at 0.001 (issue 13); measured 1.1 → 0.01 mm face vertex error, smile 0.38."""
+    body = anny_body
+    params = random_params(body, batch_size=1, scale=0.1, expression=False)
+    smile = [body.expression_labels.index(n) for n in ("mouthSmileLeft", "mouthSmileRight")]
+    params.expression = torch.zeros(1, body.n_expression)
+    params.expression[0, smile] = 0.4
+    reg, _, _ = _landmarks(body)
+    poser = Poser(body)
+    fitter = Fitter(body, poser, reg, {"all": np.arange(3)})
+    with torch.no_grad():
+        truth = body(params)
+    scan = ScanTarget.from_mesh(truth.vertices[0].numpy(), body.faces.numpy(), 3000)
+    state = fitter.initial_state(1)
+    state.rotations = poser.rotations_of(params).detach().clone()
+    state.transl = params.transl.detach().clone()
+    face = fitter.face_vertices
+    with torch.no_grad():
+        before = (fitter.pose(state)[0][0, face] - truth.vertices[0, face]).norm(dim=-1).mean()
+    stage = Stage("face", ("expression",), 10, scan_to_body=2.0, body_to_scan=1.0,
+                  face_surface=2.0, sigma_cm=2, expression_prior=1e-3)  # fmt: skip
+    targets = torch.zeros(1, reg.weight.shape[0], 3)
+    state, log = fitter.run(state, [stage], targets, torch.zeros(1, reg.weight.shape[0]), [scan])
+    assert log[0]["energy_end"] < log[0]["energy_start"]
+    with torch.no_grad():
+        after = (fitter.pose(state)[0][0, face] - truth.vertices[0, face]).norm(dim=-1).mean()
+    fitted = state.expression[0, smile]
+    assert float(before) > 5e-4 and float(after) < 0.1 * float(before), (before, after)
+    assert torch.allclose(fitted, torch.tensor([0.4, 0.4]), atol=0.05), fitted
+    low, high = body.expression_range
+    assert low <= float(state.expression.min()) and float(state.expression.max()) <= high

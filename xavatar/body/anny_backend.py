@@ -187,6 +187,7 @@ class AnnyBody(BodyModel):
     name = "anny"
     expression_range = (-1.0, 2.0)
     expression_hint = " (Anny facial-action weights, nominally 0 … 1)"
+    expression_fit_range = (-0.5, 1.5)  # a wall at 0 and 1 would trap the many actions at 0
 
     def __init__(self, phenotype: Tensor | None = None) -> None:
         super().__init__()

@@ -165,6 +165,8 @@ class BodyModel(nn.Module, ABC):
     #: Accepted range of ``expression`` values and what they are (backends set their own).
     expression_range: tuple[float, float] = (-10.0, 10.0)
     expression_hint: str = ""
+    #: Where fits keep the expression: the values a face really takes (inside the range).
+    expression_fit_range: tuple[float, float] = (-5.0, 5.0)
     #: Accepted range of ``shape`` values given in BodyParams (None: the backend checks them).
     shape_range: tuple[float, float] | None = None
     shape_hint: str = ""

@@ -67,6 +67,11 @@ class Stage:
     The point-to-plane terms match only within ``max_match`` and with agreeing normals, so a
     finger fitted curled into the palm never sees the scan of the straight finger it should
     be; this term pulls it out."""
+    face_surface: float = 0.0
+    """Weight of the same Chamfer term over the face (:attr:`Fitter.face_vertices`, box
+    margin :attr:`Fitter.face_margin`).  The point-to-plane terms leave the face free to
+    slide along the scan, and an expression is mostly such sliding (lips, cheeks), so on
+    bare skin the point-to-point pairs pin it."""
     clothing_sigma_cm: float | None = None
     """GMoF scale of the point-to-plane residuals on the clothing side, where the scan lies
     outside the body (None: ``sigma_cm`` both ways).  Small: clothing a few centimetres out
@@ -91,6 +96,30 @@ class Stage:
     """The same on the free bones' rotations, as the change of their frame-to-frame rotation
     seen at each bone's far end (Δω · lever, cm, summed over bones): smooths what the
     landmarks do not see (twist about a straight limb)."""
+
+
+def _expression_whitening(poser: Poser) -> tuple[Tensor, Tensor]:
+    """(W, W⁻¹), both (n_expr, n_expr) symmetric: the fit moves z = e W⁻¹ instead of the
+    expression e = z W, where W = G^-½ and G = B Bᵀ / M is the Gram matrix of the expression
+    basis B (n_expr, 3V) in metres over the M vertices it moves.  A unit step of z in any
+    direction moves them by a metre RMS, as a unit of u moves a bone's end.  Raw facial
+    actions are badly conditioned for L-BFGS: a unit moves the face ~2 mm (hundreds of
+    times less than a metre of u) and the 52 actions overlap (Anny's singular values span a
+    factor of 120).  Measured (issue 13): a 0.4 smile was fitted 0.001; with a per-action
+    scale alone it took 20 outer steps; whitened, 10."""
+    basis = poser.expression_basis
+    n = basis.shape[0]
+    if n == 0:
+        return torch.zeros(0, 0), torch.zeros(0, 0)
+    # per vertex the expressions move (the face, not the whole body), so that a unit of z is
+    # a metre RMS over the face, as a unit of u is a metre at a bone's end
+    moved = int((basis.norm(dim=-1) > 1e-5).any(0).sum().clamp_min(1))
+    flat = basis.reshape(n, -1).double()
+    lam, q = torch.linalg.eigh(flat @ flat.T / moved)
+    s = lam.clamp_min(float(lam.max()) * 1e-8).sqrt()
+    whiten = (q / s) @ q.T
+    colour = (q * s) @ q.T
+    return whiten.float(), colour.float()
 
 
 @dataclass
@@ -236,16 +265,20 @@ class Fitter:
         self._refresh = True
         self.lever = _lever_arms(body).unsqueeze(-1)  # (J, 1) metres
         self.prior_weight = secondary_bone_weights(body)  # (J,)
+        self.expression_whiten, self.expression_colour = _expression_whitening(poser)
         # part of each vertex for the surface terms: 0 body, 1 face (+ eyes/mouth), 2/3 hands
         self.part_of = torch.where(body.part_labels == 4, 1, body.part_labels).long()
         #: (H,) vertex indices of each hand (the hand-region term, the finger search)
         self.hand_vertices = {side: (self.part_of == part).nonzero().flatten()
                               for side, part in (("left_hand", 2), ("right_hand", 3))}  # fmt: skip
         self.hand_margin = 0.05  # metres around a fitted hand's box (a straight finger's reach)
+        #: (F,) the face's vertices (label FACE; not the eyes and mouth, which scans rarely see)
+        self.face_vertices = (body.part_labels == 1).nonzero().flatten()
+        self.face_margin = 0.01
         #: (V,) cm: how far inside the scan each body vertex is fitted (tight clothing's
         #: thickness; NaN: unknown or loose, fitted one-sided) — see :func:`clothing_thickness`
         self.clothing_thickness: Tensor | None = None
-        self._hand_pairs: dict[int, list] = {}
+        self._region_pairs: dict[tuple[int, str], list] = {}
 
     # ---- the pieces of the energy ---------------------------------------------------------
     def pose(self, state: FitState, vertices: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -286,36 +319,43 @@ class Fitter:
                 r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0  # > 0: scan outside the body
                 rho = self._surface_rho(r, s_vi, sigma, stage.clothing_sigma_cm)
                 total = total + stage.scan_to_body * self._per_part(rho, s_vi)
-            if stage.hand_surface > 0:
-                if self._refresh or b not in self._hand_pairs:
-                    self._hand_pairs[b] = self._match_hands(v.detach(), scan)
-                for s_pts, s_vi, h_vi, h_pts in self._hand_pairs[b]:
+            for weight, key in ((stage.hand_surface, "hands"), (stage.face_surface, "face")):
+                if weight <= 0:
+                    continue
+                if self._refresh or (b, key) not in self._region_pairs:
+                    self._region_pairs[b, key] = self._match_regions(v.detach(), scan, key)
+                for s_pts, s_vi, r_vi, r_pts in self._region_pairs[b, key]:
                     sp = torch.from_numpy(s_pts).to(v)
-                    hp = torch.from_numpy(h_pts).to(v)
+                    rp = torch.from_numpy(r_pts).to(v)
                     d2 = ((sp - v[s_vi]) * 100.0).square().sum(-1)
-                    e2 = ((v[h_vi] - hp) * 100.0).square().sum(-1)
-                    total = total + stage.hand_surface * (
+                    e2 = ((v[r_vi] - rp) * 100.0).square().sum(-1)
+                    total = total + weight * (
                         gmof(d2, stage.hand_sigma_cm).mean() + gmof(e2, stage.hand_sigma_cm).mean()
                     )
         return total / max(len(scans), 1)
 
-    def _match_hands(self, v: Tensor, scan: ScanTarget) -> list:
-        """Per hand: (scan points in the hand's box (N, 3), their nearest body vertex (N,),
-        the hand's vertices (H,), their nearest scan points (H, 3)); hands without scan
-        points in their box are skipped."""
+    def _match_regions(self, v: Tensor, scan: ScanTarget, key: str) -> list:
+        """Per region of ``key`` ("hands": each hand; "face"): (scan points in the region's
+        box (N, 3), their nearest body vertex in the box (N,), the region's vertices (H,),
+        their nearest scan points (H, 3)); regions without scan points in their box are
+        skipped."""
         vd = v.numpy().astype(np.float64)
+        if key == "hands":
+            regions, margin = list(self.hand_vertices.values()), self.hand_margin
+        else:
+            regions, margin = [self.face_vertices], self.face_margin
         out = []
-        for hand in self.hand_vertices.values():
-            if not len(hand):
+        for region in regions:
+            if not len(region):
                 continue
-            box = box_around(vd[hand.numpy()], self.hand_margin)
+            box = box_around(vd[region.numpy()], margin)
             s_pts = scan.points[in_box(scan.points, box)]
             b_in = np.flatnonzero(in_box(vd, box))
             if len(s_pts) < 10 or not len(b_in):
                 continue
             _, nearest_b = cKDTree(vd[b_in]).query(s_pts)
-            _, nearest_s = cKDTree(s_pts).query(vd[hand.numpy()])
-            out.append((s_pts, torch.from_numpy(b_in[nearest_b]), hand, s_pts[nearest_s]))
+            _, nearest_s = cKDTree(s_pts).query(vd[region.numpy()])
+            out.append((s_pts, torch.from_numpy(b_in[nearest_b]), region, s_pts[nearest_s]))
         return out
 
     def _surface_rho(self, outward: Tensor, vertex: Tensor, sigma: float,
@@ -418,6 +458,11 @@ class Fitter:
         e = e + stage.hand_prior * (sq * hands).sum() / b
         e = e + stage.jaw_prior * (sq * self.masks["jaw"][:, 0]).sum() / b
         e = e + stage.expression_prior * state.expression.square().sum() / b
+        if "expression" in stage.free:  # a wall at the values a face takes (per unit²)
+            low, high = self.body.expression_fit_range
+            x = state.expression
+            e = e + 10.0 * ((low - x).clamp_min(0).square() + (x - high).clamp_min(0).square()
+                            ).sum() / b  # fmt: skip
         e = e + stage.shape_prior * state.shape_offset.square().sum()
         return e
 
@@ -467,8 +512,11 @@ class Fitter:
         # so a finger and the spine get gradients of the same scale (a diagonal
         # preconditioner; without it L-BFGS crawls on the hands)
         u = (state.rotations * self.lever).detach()
+        # and the expression as whitened face motion z (e = z W, see _expression_whitening)
+        colour, whiten = self.expression_colour.to(u), self.expression_whiten.to(u)
+        ex = (state.expression @ colour).detach()
         tensors = {"rot": u, "transl": state.transl,
-                   "expr": state.expression, "shape": state.shape_offset}  # fmt: skip
+                   "expr": ex, "shape": state.shape_offset}  # fmt: skip
         train = [tensors["rot"]] if mask.any() else []
         if "transl" in stage.free:
             train.append(tensors["transl"])
@@ -485,6 +533,7 @@ class Fitter:
             nonlocal first
             opt.zero_grad()
             state.rotations = u / self.lever
+            state.expression = ex @ whiten
             energy = self.energy(state, stage, targets, confidence, scans)
             self._refresh = False
             first = float(energy.detach()) if first is None else first
@@ -505,6 +554,8 @@ class Fitter:
             opt.step(closure)
             self._clamp_shape(state, stage)
         state.rotations = (u / self.lever).detach()
+        # the wall (prior_energy) keeps it near; a step clamp would break L-BFGS's history
+        state.expression = (ex @ whiten).detach().clamp(*self.body.expression_fit_range)
         self._refresh = True
         with torch.no_grad():
             last = float(self.energy(state, stage, targets, confidence, scans))
@@ -523,7 +574,7 @@ class Fitter:
 
     def energy(self, state, stage, targets, confidence, scans) -> Tensor:
         surface = bool(scans) and (stage.scan_to_body > 0 or stage.body_to_scan > 0
-                                   or stage.hand_surface > 0)
+                                   or stage.hand_surface > 0 or stage.face_surface > 0)
         if not surface and stage.penetration == 0:  # landmarks only: pose the few vertices used
             vertices, joints = self.pose(state, self._lm_vertices)
             lm = self._lm_regressor(vertices, joints)

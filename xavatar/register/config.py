@@ -77,5 +77,11 @@ class RegisterConfig:
     errors."""
     hand_surface: float = 2.0
     """Weight of the hand-region Chamfer term in the hands and face stages (0: off)."""
+    face_surface: float = 2.0
+    """Weight of the face-region Chamfer term in the face stage (0: off): on bare skin the
+    point-to-point pairs pin the expression, which the point-to-plane terms let slide.
+    Measured (quick demo subject, 8 frames of a train take): face vertex error 0.65 → 0.32
+    mm (with the face stage's expression prior 1e-3; without the term a weaker prior lets
+    unseen facial actions drift, 1.09 mm)."""
     surface_samples: int = 6000
     """Scan points of the scan → body term per frame."""

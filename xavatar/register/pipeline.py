@@ -71,6 +71,7 @@ def _stages(
     surface_landmarks: float = 1.0,
     clothing_sigma_cm: float | None = None,
     face_landmark_weight: float = 3.0,
+    face_surface: float = 0.0,
 ) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
@@ -79,7 +80,8 @@ def _stages(
     ``surface_landmarks``: scale of every landmark weight in the stages that also fit the scan
     (see :attr:`RegisterConfig.surface_landmark_weight`); ``clothing_sigma_cm``: their
     clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`); ``face_landmark_weight``:
-    the face landmarks' weight in the face stage (before ``surface_landmarks``)."""
+    the face landmarks' weight in the face stage (before ``surface_landmarks``);
+    ``face_surface``: the face-region Chamfer weight there."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
@@ -105,8 +107,9 @@ def _stages(
               pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
               0.01, weak({**late, "face": face_landmark_weight}), hand_surface=hand_surface,
-              scan_to_body=2.0, body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm,
-              sigma_cm=2, pose_prior=1e-3, hand_prior=1e-3, expression_prior=1e-2),
+              face_surface=face_surface, scan_to_body=2.0, body_to_scan=1.0,
+              clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2, pose_prior=1e-3,
+              hand_prior=1e-3, expression_prior=1e-3),
     ]  # fmt: skip
 
 
@@ -331,7 +334,7 @@ class Registrar:
             scale *= self.config.warm_iterations
         c = self.config
         stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
-                         c.clothing_sigma_cm, c.face_landmark_weight)  # fmt: skip
+                         c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface)  # fmt: skip
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:
