@@ -271,5 +271,5 @@ def test_face_stage_recovers_a_known_expression(anny_body):
     fitted = state.expression[0, smile]
     assert float(before) > 5e-4 and float(after) < 0.1 * float(before), (before, after)
     assert torch.allclose(fitted, torch.tensor([0.4, 0.4]), atol=0.05), fitted
-    low, high = body.expression_range
+    low, high = body.expression_fit_range  # the values a face takes (inside the accepted)
     assert low <= float(state.expression.min()) and float(state.expression.max()) <= high

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from xavatar.body.base import BodyModel
 from xavatar.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
+from xavatar.body.parts import PartLabel
 from xavatar.body.pose import bone_fields
 from xavatar.fitting.landmarks import LandmarkRegressor
 from xavatar.fitting.poser import Poser
@@ -273,7 +274,7 @@ class Fitter:
                               for side, part in (("left_hand", 2), ("right_hand", 3))}  # fmt: skip
         self.hand_margin = 0.05  # metres around a fitted hand's box (a straight finger's reach)
         #: (F,) the face's vertices (label FACE; not the eyes and mouth, which scans rarely see)
-        self.face_vertices = (body.part_labels == 1).nonzero().flatten()
+        self.face_vertices = (body.part_labels == PartLabel.FACE).nonzero().flatten()
         self.face_margin = 0.01
         #: (V,) cm: how far inside the scan each body vertex is fitted (tight clothing's
         #: thickness; NaN: unknown or loose, fitted one-sided) — see :func:`clothing_thickness`
