@@ -513,15 +513,16 @@ class Fitter:
         # so a finger and the spine get gradients of the same scale (a diagonal
         # preconditioner; without it L-BFGS crawls on the hands)
         u = (state.rotations * self.lever).detach()
-        # and the expression as whitened face motion z (e = z W, see _expression_whitening)
-        colour, whiten = self.expression_colour.to(u), self.expression_whiten.to(u)
-        ex = (state.expression @ colour).detach()
+        # and a free expression as whitened face motion z (e = z W, see _expression_whitening)
+        fit_expression = "expression" in stage.free
+        whiten = self.expression_whiten.to(u)
+        ex = (state.expression @ self.expression_colour.to(u)).detach() if fit_expression else None
         tensors = {"rot": u, "transl": state.transl,
                    "expr": ex, "shape": state.shape_offset}  # fmt: skip
         train = [tensors["rot"]] if mask.any() else []
         if "transl" in stage.free:
             train.append(tensors["transl"])
-        if "expression" in stage.free:
+        if fit_expression:
             train.append(tensors["expr"])
         if "shape" in stage.free:
             train.append(tensors["shape"])
@@ -534,7 +535,8 @@ class Fitter:
             nonlocal first
             opt.zero_grad()
             state.rotations = u / self.lever
-            state.expression = ex @ whiten
+            if fit_expression:
+                state.expression = ex @ whiten
             energy = self.energy(state, stage, targets, confidence, scans)
             self._refresh = False
             first = float(energy.detach()) if first is None else first
@@ -555,8 +557,9 @@ class Fitter:
             opt.step(closure)
             self._clamp_shape(state, stage)
         state.rotations = (u / self.lever).detach()
-        # the wall (prior_energy) keeps it near; a step clamp would break L-BFGS's history
-        state.expression = (ex @ whiten).detach().clamp(*self.body.expression_fit_range)
+        if fit_expression:  # the wall (prior_energy) keeps it near; a step clamp would break
+            # L-BFGS's history
+            state.expression = (ex @ whiten).detach().clamp(*self.body.expression_fit_range)
         self._refresh = True
         with torch.no_grad():
             last = float(self.energy(state, stage, targets, confidence, scans))
