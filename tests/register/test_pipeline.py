@@ -83,7 +83,7 @@ def test_register_recovers_the_true_registration(registered):
     frame = rep["frames"][0]
     assert frame["landmarks"]["body"] >= 18 and frame["reprojection_px"] < 1.0
     stages = [s["stage"] for s in frame["stages"]]
-    fitted = ["global", "body", "surface", "finger_search", "hands", "face"]
+    fitted = ["global", "body", "surface", "finger_search", "hands", "face", "expression"]
     # the first frame is fitted again once the clothing thickness is known
     again = ["surface_in_clothing", "hands_in_clothing", "face_in_clothing", "refit_in_clothing"]
     assert stages == fitted + again, stages

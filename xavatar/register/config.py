@@ -83,5 +83,11 @@ class RegisterConfig:
     Measured (quick demo subject, 8 frames of a train take): face vertex error 0.65 → 0.32
     mm (with the face stage's expression prior 1e-3; without the term a weaker prior lets
     unseen facial actions drift, 1.09 mm)."""
+    cold_face_iterations: float = 3.0
+    """The face stage of a take's first frame (no previous frame to start from) runs this
+    many times its iterations: the expression starts neutral, and a strong first expression
+    left short is carried for several warm frames (quick demo subject, first 4 frames of a
+    test take: face vertex error 3.1 / 2.2 / 1.4 / 0.8 mm; with ×3 and the expression stage
+    1.7 / 1.5 / 0.9 / 0.4)."""
     surface_samples: int = 6000
     """Scan points of the scan → body term per frame."""

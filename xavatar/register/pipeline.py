@@ -110,6 +110,13 @@ def _stages(
               face_surface=face_surface, scan_to_body=2.0, body_to_scan=1.0,
               clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2, pose_prior=1e-3,
               hand_prior=1e-3, expression_prior=1e-3),
+        # the face alone, against its own terms: in the face stage the expression converges
+        # slowly beside the whole pose (4 frames of a test take from a strong expression:
+        # face 3.1 / 2.2 / 1.4 / 0.8 mm → 2.6 / 2.0 / 1.0 / 0.4), and without the surface
+        # terms over the whole body this stage costs half the face stage's time
+        Stage("expression", ("jaw", "eyes", "expression"), n(6), 0.01,
+              {"face": face_landmark_weight * surface_landmarks}, face_surface=face_surface,
+              sigma_cm=2, expression_prior=1e-3),
     ]  # fmt: skip
 
 
@@ -376,6 +383,9 @@ class Registrar:
         c = self.config
         stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
                          c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface)  # fmt: skip
+        if previous is None and c.cold_face_iterations != 1.0:
+            stages = [replace(s, iterations=max(1, round(s.iterations * c.cold_face_iterations)))
+                      if s.name == "face" else s for s in stages]  # fmt: skip
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:
