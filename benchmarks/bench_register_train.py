@@ -11,13 +11,14 @@ registrations and on ours — animated with the matching registrations of the te
 (true ones / ours) and evaluated against the true test scans with the demo's metrics.
 
 Writes benchmarks/results/register_train.json: the registration's errors against the truth
-(as bench_register), its cost, and both avatars' metrics with the relative change.  About
+(as bench_register) and its test meshes' own CD against the test scans (true and ours), its cost, and both avatars' metrics with the relative change.  About
 40 minutes on 2 cores.
 """
 
 import argparse
 import json
 import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -59,6 +60,20 @@ def _avatar(subject: Path, motion_root: Path, gt: Path, root: Path, settings) ->
             "train_seconds": round(trained, 1)}  # fmt: skip
 
 
+def _registration_cd(subject: Path, gt: Path, root: Path, settings) -> dict:
+    """The test registrations' own meshes as the prediction, against the true test scans: the
+    floor an avatar animated with them sits on (Hands and Face are body-model parts of the
+    scan, so the true registrations score 0 there up to the face region's border)."""
+    pred = root / "registration_pred"
+    for take in Subject.open(subject).all_takes("test"):
+        (pred / take.name).mkdir(parents=True, exist_ok=True)
+        for i, f in enumerate(take.frames):
+            shutil.copyfile(take.registration_ply(f), pred / take.name / f"{i:04d}_def.ply")
+    r = evaluate(pred, gt, "test", root / "registration_metrics.json",
+                 samples=settings.samples, views=0)  # fmt: skip
+    return {k: round(float(r["mean"][k]), 4) for k in KEYS if not k.endswith("psnr")}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="keep the subjects and runs here")
@@ -96,6 +111,9 @@ def main() -> None:
             "seconds_total": round(seconds, 1),
             "errors": _errors(truth, mine, regressor),
         }
+        registration["mesh_cd_true"] = _registration_cd(subject, subject, root / "cd_true",
+                                                        settings)  # fmt: skip
+        registration["mesh_cd_ours"] = _registration_cd(reg, subject, root / "cd_ours", settings)
         print("registration", json.dumps(registration))  # noqa: T201
         true_arm = _avatar(subject, subject, subject, root / "true_reg", settings)
         print("true registrations", json.dumps(true_arm))  # noqa: T201
