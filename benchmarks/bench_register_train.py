@@ -11,8 +11,9 @@ registrations and on ours — animated with the matching registrations of the te
 (true ones / ours) and evaluated against the true test scans with the demo's metrics.
 
 Writes benchmarks/results/register_train.json: the registration's errors against the truth
-(as bench_register) and its test meshes' own CD against the test scans (true and ours), its cost, and both avatars' metrics with the relative change.  About
-40 minutes on 2 cores.
+(as bench_register) and its test meshes' own CD against the test scans (true and ours),
+its cost, and both avatars' metrics with the relative change.  About 45 minutes on 2
+cores.
 """
 
 import argparse
