@@ -73,11 +73,6 @@ class Stage:
     margin :attr:`Fitter.face_margin`).  The point-to-plane terms leave the face free to
     slide along the scan, and an expression is mostly such sliding (lips, cheeks), so on
     bare skin the point-to-point pairs pin it."""
-    part_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    """Weights of the body, the face, the left and the right hand in the point-to-plane
-    terms (each part's mean; see :meth:`Fitter._per_part`).  The shape stage turns the hands
-    down: a hand the detector misread is off by centimetres, and at full weight the shape
-    bends to explain it."""
     clothing_sigma_cm: float | None = None
     """GMoF scale of the point-to-plane residuals on the clothing side, where the scan lies
     outside the body (None: ``sigma_cm`` both ways).  Small: clothing a few centimetres out
@@ -319,12 +314,12 @@ class Fitter:
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
                 r = ((v[m_idx] - qp) * qn).sum(-1) * 100.0  # > 0: body outside the scan
                 rho = self._surface_rho(-r, m_idx, sigma, stage.clothing_sigma_cm)
-                total = total + stage.body_to_scan * self._per_part(rho, m_idx, stage.part_weights)
+                total = total + stage.body_to_scan * self._per_part(rho, m_idx)
             if stage.scan_to_body > 0 and len(s_idx):
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
                 r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0  # > 0: scan outside the body
                 rho = self._surface_rho(r, s_vi, sigma, stage.clothing_sigma_cm)
-                total = total + stage.scan_to_body * self._per_part(rho, s_vi, stage.part_weights)
+                total = total + stage.scan_to_body * self._per_part(rho, s_vi)
             for weight, key in ((stage.hand_surface, "hands"), (stage.face_surface, "face")):
                 if weight <= 0:
                     continue
@@ -400,17 +395,15 @@ class Fitter:
         depth[idx] = np.einsum("ij,ij->i", scan.points[q] - vd[idx], scan.normals[q]) * 100
         return depth
 
-    def _per_part(self, values: Tensor, vertex: Tensor,
-                  weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)) -> Tensor:  # fmt: skip
-        """Mean of per-pair values within each body part (body, face, each hand), times the
-        part's weight, summed: a hand's few hundred pairs weigh as much as the body's
-        thousands."""
+    def _per_part(self, values: Tensor, vertex: Tensor) -> Tensor:
+        """Mean of per-pair values within each body part (body, face, each hand), summed: a
+        hand's few hundred pairs weigh as much as the body's thousands."""
         part = self.part_of[vertex]
         total = values.new_zeros(())
         for k in range(4):
             sel = part == k
-            if weights[k] > 0 and sel.any():
-                total = total + weights[k] * values[sel].mean()
+            if sel.any():
+                total = total + values[sel].mean()
         return total
 
     def _match(self, v: Tensor, n: Tensor, scan: ScanTarget):

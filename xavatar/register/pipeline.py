@@ -121,41 +121,26 @@ def _stages(
 
 
 def _shape_stages(scale: float) -> list[Stage]:
-    """One round of shape estimation: pose, face and shape together against the surface.
+    """One round of shape estimation: pose and shape together against the surface.
 
     Measured on the minimal synthetic subject (issue 13), from the same start, 8 rounds:
     alternating pose-only, shape-only and joint stages ended 14.0 mm (canonical mean vertex
     distance) from the true shape, one joint stage of the same total length 8.3 mm — pose
-    and shape are coupled (stature against bent limbs), so alternating crawls.
-
-    The rounds start from each frame's own full fit (:meth:`Registrar.estimate_shape`).  On
-    the bench's minimal take (4 frames, MediaPipe) the canonical error of the estimated shape
-    (body / face / hands, mm) was 1.32 / 1.55 / 1.68 with the former round (landmarks 0.02,
-    pose prior 1e-3, no face, hands at full weight, started from the landmark-only pose);
-    with the per-frame start and the face freed 1.13 / 1.10 / 1.51; without landmarks and
-    pose prior 0.55 / 0.20 / 0.53; with the hands turned down 0.40 / 0.24 / 0.47 (at a
-    tenth 0.44 / 0.31 / 0.57).  At the true pose and shape the round's energy is 0.002;
-    the former round ended at 0.29, this one at 0.012."""
+    and shape are coupled (stature against bent limbs), so alternating crawls."""
 
     def n(k: int) -> int:
         return max(1, round(k * scale))
 
-    # hands neither free nor in the surface terms: two of the four frames had a hand 2-3 cm
-    # off (MediaPipe misread the gesture) that the shape bent to explain; the phenotype sets
-    # the hands' size anyway
-    pose = ("global", "transl", "body")
-    # no landmarks: the shape is read off the surface, and the per-frame start already put
-    # the pose in its basin; the landmarks' ~2 cm of detector bias only pulled it off
-    groups = {"body": 0.0, "left_hand": 0.0, "right_hand": 0.0, "face": 0.0}
+    pose = ("global", "transl", "body", "left_hand", "right_hand")
+    # the shape is read off the surface.  Landmarks only keep the pose in its basin: their
+    # definitions carry ~2 cm of detector bias (23 mm mean on the body joints of the true
+    # fit), which at weight 0.2 outweighed the whole surface term and pulled the shape off.
+    groups = {"body": 0.02, "left_hand": 0.02, "right_hand": 0.02, "face": 0.02}
     # one-sided: clothing outside the body stops pulling it outwards (skirt subject: posed
-    # vertex error of the shape frames 31 → 9 mm; no change on bare skin).  No pose prior:
-    # it pulls each limb towards the rest pose, which the shape then makes up for
-    surface = {"scan_to_body": 2.0, "body_to_scan": 1.0, "sigma_cm": 3, "pose_prior": 0.0,
-               "shape_prior": 1e-3, "clothing_sigma_cm": 1.0,
-               "part_weights": (1.0, 1.0, 0.0, 0.0)}  # fmt: skip
-    # the face too: a frame whose expression stayed neutral bends the head's shape
-    face = ("jaw", "eyes", "expression")
-    return [Stage("shape_joint", (*pose, *face, "shape"), n(18), 0.01, groups, **surface)]
+    # vertex error of the shape frames 31 → 9 mm; no change on bare skin)
+    surface = {"scan_to_body": 2.0, "body_to_scan": 1.0, "sigma_cm": 3, "pose_prior": 1e-3,
+               "shape_prior": 1e-3, "clothing_sigma_cm": 1.0}  # fmt: skip
+    return [Stage("shape_joint", (*pose, "shape"), n(18), 0.01, groups, **surface)]
 
 
 # ---- input -----------------------------------------------------------------------------------
@@ -308,15 +293,9 @@ class Registrar:
         targets, conf = self._targets(located)
         self._require_body(located, "shape estimation")
         surfaces = [ScanTarget.from_mesh(v, f, self.config.surface_samples) for v, f, _ in scans]
-        # each frame first fitted alone as a frame of the sequence is (surface, fingers, hands,
-        # face and expression): hands and faces left in their landmark-only pose are made up
-        # for by the shape (see :func:`_shape_stages`)
-        fits = [self._fit_scan(targets[i : i + 1], conf[i : i + 1], surfaces[i], None)
-                for i in range(len(scans))]  # fmt: skip
-        state = FitState(*(torch.cat([getattr(f[0], k) for f in fits])
-                           for k in ("rotations", "transl", "expression")),
-                         torch.zeros_like(fits[0][0].shape_offset))  # fmt: skip
-        logs = [f[1] for f in fits]
+        state = self.fitter.align(self.fitter.initial_state(len(scans)), targets, conf, self.torso)
+        state, log = self.fitter.run(state, _stages(self.config.iterations)[:2], targets, conf)
+        logs = [log]
         previous = float("inf")
         for _ in range(self.config.shape_rounds):
             state, log = self.fitter.run(state, _shape_stages(self.config.iterations), targets,
