@@ -72,6 +72,7 @@ def _stages(
     clothing_sigma_cm: float | None = None,
     face_landmark_weight: float = 3.0,
     face_surface: float = 0.0,
+    face_iterations: float = 1.0,
 ) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
@@ -81,7 +82,8 @@ def _stages(
     (see :attr:`RegisterConfig.surface_landmark_weight`); ``clothing_sigma_cm``: their
     clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`); ``face_landmark_weight``:
     the face landmarks' weight in the face stage (before ``surface_landmarks``);
-    ``face_surface``: the face-region Chamfer weight there."""
+    ``face_surface``: the face-region Chamfer weight there; ``face_iterations``: a factor on
+    the face stage's length (:attr:`RegisterConfig.cold_face_iterations`)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
@@ -105,7 +107,8 @@ def _stages(
               weak({**late, "face": 1.0}), scan_to_body=2.0, hand_surface=hand_surface,
               body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2,
               pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
-        Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"), n(6),
+        Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"),
+              max(1, round(n(6) * face_iterations)),
               0.01, weak({**late, "face": face_landmark_weight}), hand_surface=hand_surface,
               face_surface=face_surface, scan_to_body=2.0, body_to_scan=1.0,
               clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2, pose_prior=1e-3,
@@ -115,7 +118,7 @@ def _stages(
         # face 3.1 / 2.2 / 1.4 / 0.8 mm → 2.6 / 2.0 / 1.0 / 0.4), and without the surface
         # terms over the whole body this stage costs half the face stage's time
         Stage("expression", ("jaw", "eyes", "expression"), n(6), 0.01,
-              {"face": face_landmark_weight * surface_landmarks}, face_surface=face_surface,
+              weak({"face": face_landmark_weight}), face_surface=face_surface,
               sigma_cm=2, expression_prior=1e-3),
     ]  # fmt: skip
 
@@ -333,8 +336,29 @@ class Registrar:
         self._require_body([located], "frame's")
         scan = ScanTarget.from_mesh(vertices, faces, self.config.surface_samples)
         t_fit = time.perf_counter()
-        state, log, stages = self._fit_scan(targets, conf, scan, previous)
+        scale = self.config.iterations
+        if previous is None:
+            state = self.fitter.align(self.fitter.initial_state(1), targets, conf, self.torso)
+        else:
+            state = previous.detach()
+            scale *= self.config.warm_iterations
         c = self.config
+        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
+                         c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface,
+                         c.cold_face_iterations if previous is None else 1.0)  # fmt: skip
+        split = [s.name for s in stages].index("hands")
+        state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
+        if self.fingers:
+            t_search = time.perf_counter()
+            rotations, found = search_finger_curls(
+                self.fitter, state.rotations, state.transl, state.expression,
+                state.shape_offset, scan.points, self.fingers,
+            )  # fmt: skip
+            state.rotations = rotations
+            log.append({"stage": "finger_search", **found,
+                        "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
+        state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
+        log += late
         if c.clothing_thickness:
             state, log = self._fit_in_clothing(state, stages, targets, conf, scan, log)
         with torch.no_grad():
@@ -349,35 +373,6 @@ class Registrar:
             "seconds": round(time.perf_counter() - start, 3),
         }
         return state, report
-
-    def _fit_scan(self, targets, conf, scan: ScanTarget, previous: FitState | None):
-        """The per-frame stages on one located scan (targets (1, L, 3), conf (1, L)), from
-        ``previous`` (warm, fewer iterations) or a torso alignment → (state, log, stages)."""
-        scale = self.config.iterations
-        if previous is None:
-            state = self.fitter.align(self.fitter.initial_state(1), targets, conf, self.torso)
-        else:
-            state = previous.detach()
-            scale *= self.config.warm_iterations
-        c = self.config
-        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
-                         c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface)  # fmt: skip
-        if previous is None and c.cold_face_iterations != 1.0:
-            stages = [replace(s, iterations=max(1, round(s.iterations * c.cold_face_iterations)))
-                      if s.name == "face" else s for s in stages]  # fmt: skip
-        split = [s.name for s in stages].index("hands")
-        state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
-        if self.fingers:
-            t_search = time.perf_counter()
-            rotations, found = search_finger_curls(
-                self.fitter, state.rotations, state.transl, state.expression,
-                state.shape_offset, scan.points, self.fingers,
-            )  # fmt: skip
-            state.rotations = rotations
-            log.append({"stage": "finger_search", **found,
-                        "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
-        state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
-        return state, log + late, stages
 
     def _fit_in_clothing(self, state, stages, targets, conf, scan, log):
         """Add this frame's clothing depths to the thickness estimate; the first frame, fitted
