@@ -18,9 +18,10 @@ from xavatar.errors import DataError, RegistrationError
 from xavatar.fitting.landmarks import fit_regressor
 from xavatar.register.config import RegisterConfig
 from xavatar.register.detect import LANDMARKS, Detection2D, ProjectingDetector, scan_key
-from xavatar.register.pipeline import register_subject
+from xavatar.register.pipeline import Registrar, _load_scan, find_takes, register_subject
 
 TINY = RegisterConfig(views=4, image_height=240, iterations=0.4, warm_iterations=0.5,
+                      warm_detail_iterations=0.5, backward_iterations=0.5,
                       shape_frames=2, shape_rounds=2, surface_samples=1500,
                       surface_landmark_weight=1.0, face_landmark_weight=3.0,
                       recalibrate_frames=0)  # fmt: skip
@@ -42,7 +43,8 @@ def _regressor(body):
 
 
 @pytest.fixture(scope="module")
-def registered(minimal_subject, tmp_path_factory):
+def projecting(minimal_subject):
+    """(truth, its body, a landmark regressor, the exact landmarks of every scan)."""
     truth = Subject.open(minimal_subject)
     true_body = open_subject_body(truth, None, None)
     reg = _regressor(true_body)
@@ -55,6 +57,12 @@ def registered(minimal_subject, tmp_path_factory):
                 lm = reg(out.vertices, out.joints).numpy()
             for i, f in enumerate(take.frames):
                 known[scan_key(read_scan_pkl(take.mesh_file(f)).vertices)] = lm[i]
+    return truth, true_body, reg, known
+
+
+@pytest.fixture(scope="module")
+def registered(minimal_subject, projecting, tmp_path_factory):
+    truth, _, reg, known = projecting
     before = sorted(p.relative_to(minimal_subject) for p in Path(minimal_subject).rglob("*"))
     out = tmp_path_factory.mktemp("registered") / "subject"
     report = register_subject(minimal_subject, out, config=TINY,
@@ -82,15 +90,53 @@ def test_register_recovers_the_true_registration(registered):
     rep = json.loads((out / "register_report.json").read_text())
     frame = rep["frames"][0]
     assert frame["landmarks"]["body"] >= 18 and frame["reprojection_px"] < 1.0
-    stages = [s["stage"] for s in frame["stages"]]
+    # the take's frames before the last were fitted again backwards; the forward fit's
+    # report is kept beside a kept refit
+    sweep = frame["backward"]
+    assert sweep["kept"] == ("backward" if sweep["energy_backward"] < sweep["energy_forward"]
+                             else "forward")  # fmt: skip
+    forward = frame.get("forward", frame)
+    stages = [s["stage"] for s in forward["stages"]]
     fitted = ["global", "body", "surface", "finger_search", "hands", "face", "expression"]
     # the first frame is fitted again once the clothing thickness is known
     again = ["surface_in_clothing", "hands_in_clothing", "face_in_clothing", "refit_in_clothing"]
     assert stages == fitted + again, stages
-    assert [s["stage"] for s in rep["frames"][1]["stages"]] == fitted
+    assert [s["stage"] for s in rep["frames"][1].get("forward", rep["frames"][1])["stages"]] \
+        == fitted
+    assert "backward" not in rep["frames"][2]  # a take's last frame is not swept
     for key in ("seconds_render", "seconds_detect", "seconds_fit", "landmark_error_mm"):
         assert key in frame
     assert report["seconds_per_frame"] > 0
+
+
+def test_backward_sweep_recovers_a_badly_started_frame(minimal_subject, projecting):
+    truth, true_body, reg, known = projecting
+    registrar = Registrar(true_body, ProjectingDetector(known), reg, TINY)
+    take = find_takes(Path(minimal_subject))[0]
+    scans = [_load_scan(take, f) for f in take.frames[:2]]
+    targets = [registrar.frame_target(s.vertices.astype(np.float64), s.faces, c)
+               for s, c in scans]  # fmt: skip
+    good, report = registrar.fit_target(targets[1], None)
+    # frame 0 as a poor forward fit leaves it: 4 cm off and with a wrong expression
+    bad = good.detach()
+    bad.transl = bad.transl + torch.tensor([0.04, 0.0, 0.0])
+    bad.expression = bad.expression + 0.3
+    states, reports = [bad, good], [{"seconds": 1.0}, report]
+    registrar.refit_backward(targets, states, reports)
+    sweep = reports[0]["backward"]
+    assert sweep["kept"] == "backward" and sweep["energy_backward"] < sweep["energy_forward"]
+    assert registrar.frame_energy(states[0], targets[0]) == pytest.approx(
+        sweep["energy_backward"], rel=1e-4
+    )
+    assert reports[0]["forward"] == {"seconds": 1.0} and "backward" not in reports[1]
+    with torch.no_grad():
+        true_v = true_body(read_take_params(truth.all_takes("train")[0], true_body)).vertices[0]
+
+        def error(state):
+            return float((true_body(registrar.params(state)).vertices[0] - true_v).norm(dim=-1)
+                         .mean())  # fmt: skip
+
+    assert error(states[0]) < 0.015 < error(bad), (error(states[0]), error(bad))
 
 
 @pytest.mark.slow

@@ -504,6 +504,21 @@ class Fitter:
             log.append(entry)
         return state, log
 
+    def evaluate(
+        self,
+        state: FitState,
+        stage: Stage,
+        targets: Tensor,
+        confidence: Tensor,
+        scans: list[ScanTarget] | None = None,
+    ) -> float:
+        """``stage``'s energy at ``state`` (fresh correspondences; inputs as :meth:`run`):
+        what two fits of the same frame are compared by."""
+        confidence = torch.where(torch.isfinite(targets).all(-1), confidence, 0.0)
+        self._refresh = True
+        with torch.no_grad():
+            return float(self.energy(state.detach(), stage, targets, confidence, scans))
+
     def _run_stage(self, state, stage, targets, confidence, scans) -> tuple[FitState, dict]:
         unknown = set(stage.free) - set(FREE)
         if unknown:

@@ -28,6 +28,11 @@ class RegisterConfig:
     """Scale of every stage's iteration count (0.5: faster, less accurate)."""
     warm_iterations: float = 0.6
     """Further scale of the stages of frames that start from the previous frame."""
+    warm_detail_iterations: float = 1.0
+    """Scale of the hands, face and expression stages of frames that start from the previous
+    frame (the other stages: ``warm_iterations``).  Fingers and expressions move more between
+    frames than the body does; at 0.6 the hands of a test take of the quick demo subject
+    drifted from 0.2 mm (its first frame, fitted cold) to 0.8–1.9 mm vertex error."""
     finger_search: bool = True
     """Before the hands stage, try a few curls per finger against the scan's hand region and
     keep the best (:mod:`xavatar.fitting.hands`): detectors' fingers on curled hands are often
@@ -89,5 +94,18 @@ class RegisterConfig:
     left short is carried for several warm frames (quick demo subject, first 4 frames of a
     test take: face vertex error 3.1 / 2.2 / 1.4 / 0.8 mm; with ×3 and the expression stage
     1.7 / 1.5 / 0.9 / 0.4)."""
+    backward_frames: int = 3
+    """After a take's first ``backward_frames + 1`` frames, fit each of its first
+    ``backward_frames`` again, last to first, each from the frame after it, and keep whichever
+    of the two fits has the lower energy (0: off).  The forward fits of a take's first frames
+    start cold or from a cold neighbour and carry a strong first expression for several
+    frames; the frames after them are in steady state."""
+    backward_iterations: float = 1.0
+    """Scale of the stages of a frame fitted again backwards (as ``warm_iterations``; a cold
+    frame's 1).  First 3 frames of a test take of the quick demo subject, face / left hand /
+    right hand vertex error (mm): forward 1.65 / 0.21 / 0.15, 1.48 / 0.47 / 0.60, 0.95 / 0.40 /
+    0.40; swept at 0.6: 0.26 / 0.38 / 0.43, 0.40 / 0.52 / 0.56, 0.52 / 0.65 / 0.61; at 1.0:
+    0.32 / 0.27 / 0.25, 0.25 / 0.24 / 0.28, 0.38 / 0.35 / 0.37 (body 6.9 / 9.6 / 12.3 →
+    5.5 / 6.2 / 9.3)."""
     surface_samples: int = 6000
     """Scan points of the scan → body term per frame."""

@@ -73,6 +73,7 @@ def _stages(
     face_landmark_weight: float = 3.0,
     face_surface: float = 0.0,
     face_iterations: float = 1.0,
+    detail_scale: float | None = None,
 ) -> list[Stage]:
     """The per-frame schedule (seed Tab. 5 in spirit; weights per cm² and rad²).
 
@@ -83,10 +84,15 @@ def _stages(
     clothing-side robust scale (:attr:`Stage.clothing_sigma_cm`); ``face_landmark_weight``:
     the face landmarks' weight in the face stage (before ``surface_landmarks``);
     ``face_surface``: the face-region Chamfer weight there; ``face_iterations``: a factor on
-    the face stage's length (:attr:`RegisterConfig.cold_face_iterations`)."""
+    the face stage's length (:attr:`RegisterConfig.cold_face_iterations`); ``detail_scale``:
+    the hands, face and expression stages' scale (default ``scale``; see
+    :attr:`RegisterConfig.warm_detail_iterations`)."""
 
     def n(k: int) -> int:  # L-BFGS outer steps (each up to 10 iterations)
         return max(1, round(k * scale))
+
+    def d(k: int) -> int:
+        return max(1, round(k * (scale if detail_scale is None else detail_scale)))
 
     body, hands, face = {"body": 1.0}, {"left_hand": 1.0, "right_hand": 1.0}, {"face": 1.0}
     allpts = {**body, **hands, **face}
@@ -103,12 +109,12 @@ def _stages(
         Stage("surface", (*pose_free, "left_hand", "right_hand"), n(10), 0.01, weak(allpts),
               scan_to_body=2.0, body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm,
               sigma_cm=3, pose_prior=1e-3, penetration=0.1),
-        Stage("hands", (*pose_free, "left_hand", "right_hand"), n(6), 0.01,
+        Stage("hands", (*pose_free, "left_hand", "right_hand"), d(6), 0.01,
               weak({**late, "face": 1.0}), scan_to_body=2.0, hand_surface=hand_surface,
               body_to_scan=1.0, clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2,
               pose_prior=1e-3, hand_prior=1e-3, penetration=0.1),
         Stage("face", (*pose_free, "left_hand", "right_hand", "jaw", "eyes", "expression"),
-              max(1, round(n(6) * face_iterations)),
+              max(1, round(d(6) * face_iterations)),
               0.01, weak({**late, "face": face_landmark_weight}), hand_surface=hand_surface,
               face_surface=face_surface, scan_to_body=2.0, body_to_scan=1.0,
               clothing_sigma_cm=clothing_sigma_cm, sigma_cm=2, pose_prior=1e-3,
@@ -117,7 +123,7 @@ def _stages(
         # slowly beside the whole pose (4 frames of a test take from a strong expression:
         # face 3.1 / 2.2 / 1.4 / 0.8 mm → 2.6 / 2.0 / 1.0 / 0.4), and without the surface
         # terms over the whole body this stage costs half the face stage's time
-        Stage("expression", ("jaw", "eyes", "expression"), n(6), 0.01,
+        Stage("expression", ("jaw", "eyes", "expression"), d(6), 0.01,
               weak({"face": face_landmark_weight}), face_surface=face_surface,
               sigma_cm=2, expression_prior=1e-3),
     ]  # fmt: skip
@@ -161,6 +167,16 @@ class InputTake:
 
     def take(self) -> Take:
         return Take(self.path, self.split, self.frames, "NONE")
+
+
+@dataclass
+class FrameTarget:
+    """What one frame is fitted to: its triangulated landmarks, its scan's surface samples,
+    and the seconds they took (:meth:`Registrar.frame_target`)."""
+
+    located: Located
+    scan: ScanTarget
+    seconds: float
 
 
 def _mesh_files(folder: Path) -> list[Path]:
@@ -325,27 +341,45 @@ class Registrar:
                 "detected no body landmarks)"
             )
 
+    def frame_target(self, vertices, faces, colors) -> "FrameTarget":
+        """One scan's landmarks (rendered views → detector → triangulation) and surface
+        samples: what a frame is fitted to, kept so that a frame can be fitted again."""
+        start = time.perf_counter()
+        located = self.locate(vertices, faces, colors)
+        self._require_body([located], "frame's")
+        scan = ScanTarget.from_mesh(vertices, faces, self.config.surface_samples)
+        return FrameTarget(located, scan, time.perf_counter() - start)
+
     def fit_frame(
         self, vertices, faces, colors, previous: FitState | None
     ) -> tuple[FitState, dict]:
         """Register one scan; ``previous`` (the last frame's fit) is the starting point."""
-        start = time.perf_counter()
-        located = self.locate(vertices, faces, colors)
+        return self.fit_target(self.frame_target(vertices, faces, colors), previous)
+
+    def fit_target(
+        self,
+        target: "FrameTarget",
+        previous: FitState | None,
+        clothing: bool = True,
+        warm_iterations: float | None = None,
+    ) -> tuple[FitState, dict]:
+        """Fit one frame's :class:`FrameTarget` from ``previous`` (None: a cold start);
+        ``clothing``: add the fit's clothing depths to the thickness estimate (off for a
+        frame fitted again); ``warm_iterations``: the stages' scale from ``previous``
+        (default :attr:`RegisterConfig.warm_iterations`)."""
+        located, scan = target.located, target.scan
         self.last_located = located
         targets, conf = self._targets([located])
-        self._require_body([located], "frame's")
-        scan = ScanTarget.from_mesh(vertices, faces, self.config.surface_samples)
         t_fit = time.perf_counter()
-        scale = self.config.iterations
+        c = self.config
+        scale = detail = c.iterations
         if previous is None:
             state = self.fitter.align(self.fitter.initial_state(1), targets, conf, self.torso)
         else:
             state = previous.detach()
-            scale *= self.config.warm_iterations
-        c = self.config
-        stages = _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
-                         c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface,
-                         c.cold_face_iterations if previous is None else 1.0)  # fmt: skip
+            scale *= c.warm_iterations if warm_iterations is None else warm_iterations
+            detail *= c.warm_detail_iterations if warm_iterations is None else warm_iterations
+        stages = self._frame_stages(scale, cold=previous is None, detail=detail)
         split = [s.name for s in stages].index("hands")
         state, log = self.fitter.run(state, stages[:split], targets, conf, [scan])
         if self.fingers:
@@ -359,20 +393,53 @@ class Registrar:
                         "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
         state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
         log += late
-        if c.clothing_thickness:
+        if clothing and self.config.clothing_thickness:
             state, log = self._fit_in_clothing(state, stages, targets, conf, scan, log)
         with torch.no_grad():
             v, j = self.fitter.pose(state)
             lm = self.regressor(v, j)[0].numpy()
         err = np.linalg.norm(lm - located.points, axis=1) * 1000
+        seconds_fit = time.perf_counter() - t_fit
         report = {
             **located.report,
             "landmark_error_mm": {g: _nanmean(err[idx]) for g, idx in self.groups.items()},
             "stages": log,
-            "seconds_fit": round(time.perf_counter() - t_fit, 3),
-            "seconds": round(time.perf_counter() - start, 3),
+            "seconds_fit": round(seconds_fit, 3),
+            "seconds": round(seconds_fit + target.seconds, 3),
         }
         return state, report
+
+    def _frame_stages(self, scale: float, cold: bool, detail: float | None = None) -> list[Stage]:
+        c = self.config
+        return _stages(scale, c.hand_landmark_weight, c.hand_surface, c.surface_landmark_weight,
+                       c.clothing_sigma_cm, c.face_landmark_weight, c.face_surface,
+                       c.cold_face_iterations if cold else 1.0, detail)  # fmt: skip
+
+    def frame_energy(self, state: FitState, target: "FrameTarget") -> float:
+        """The face stage's energy (every landmark, surface and prior term of a frame) of
+        ``state`` against ``target``, under the current clothing thickness."""
+        face = next(s for s in self._frame_stages(1.0, cold=False) if s.name == "face")
+        targets, conf = self._targets([target.located])
+        return self.fitter.evaluate(state, face, targets, conf, [target.scan])
+
+    def refit_backward(
+        self, targets: list["FrameTarget"], states: list[FitState], reports: list[dict]
+    ) -> None:
+        """Fit frames ``len(targets) - 2`` … 0 of a take again, each from the (kept) fit of
+        the frame after it, and keep the refit where its :meth:`frame_energy` is lower;
+        ``states`` and ``reports`` (the take's fits so far) are updated in place (see
+        :attr:`RegisterConfig.backward_frames`)."""
+        for k in range(len(targets) - 2, -1, -1):
+            state, report = self.fit_target(targets[k], states[k + 1], clothing=False,
+                                            warm_iterations=self.config.backward_iterations)
+            forward, backward = (self.frame_energy(s, targets[k]) for s in (states[k], state))
+            entry = {"energy_forward": forward, "energy_backward": backward,
+                     "kept": "backward" if backward < forward else "forward",
+                     "seconds": report["seconds_fit"]}  # fmt: skip
+            spent = reports[k]["seconds"] + report["seconds_fit"]  # both fits, one detection
+            if backward < forward:
+                states[k], reports[k] = state, {**report, "forward": reports[k]}
+            reports[k].update(backward=entry, seconds=round(spent, 3))
 
     def _fit_in_clothing(self, state, stages, targets, conf, scan, log):
         """Add this frame's clothing depths to the thickness estimate; the first frame, fitted
@@ -545,13 +612,23 @@ def register_subject(
     bar = Progress(desc="register", total=total, unit="frame")
     for t in takes:
         dst = out / t.split / t.path.name
-        previous = None
-        for f in t.frames:
+        head = config.backward_frames + 1  # the frames swept backwards once all are fitted
+        states, reports, kept = [], [], []
+        for i, f in enumerate(t.frames):
             scan, colors = _load_scan(t, f)
-            state, rep = registrar.fit_frame(scan.vertices.astype(np.float64), scan.faces, colors,
-                                             previous)  # fmt: skip
-            previous = state
+            target = registrar.frame_target(scan.vertices.astype(np.float64), scan.faces, colors)
+            state, rep = registrar.fit_target(target, states[-1] if states else None)
+            states.append(state)
+            reports.append(rep)
+            kept.append(target if i < head else None)
             _write_scan(t, f, dst, scan, colors)
+            if i + 1 == head and head > 1:
+                registrar.refit_backward(kept[:head], states, reports)
+                kept = [None] * head
+            bar.update(1)
+        if 1 < len(t.frames) < head:  # a short take: sweep what it has
+            registrar.refit_backward(kept, states, reports)
+        for f, state, rep in zip(t.frames, states, reports, strict=True):
             params = registrar.params(state)
             stem = dst / sub / f"mesh-f{f:05d}_{sub.lower()}"
             stem.parent.mkdir(parents=True, exist_ok=True)
@@ -565,7 +642,6 @@ def register_subject(
             source = {} if t.files is None else {"source": str(t.files[f - 1])}
             frames_report.append({"split": t.split, "take": t.path.name, "frame": f, **source,
                                   **rep})  # fmt: skip
-            bar.update(1)
     bar.close()
     seconds = time.perf_counter() - start
     report = {
