@@ -301,14 +301,20 @@ class Fitter:
     def surface_energy(
         self, vertices: Tensor, scans: list[ScanTarget], stage: Stage, sigma: float
     ) -> Tensor:
-        normals = vertex_normals(vertices.detach(), self.faces)
         total = vertices.new_zeros(())
         for b, scan in enumerate(scans):
-            v, n = vertices[b], normals[b]
+            v = vertices[b]
             point_to_plane = stage.body_to_scan > 0 or stage.scan_to_body > 0
             if point_to_plane and (self._refresh or b not in self._matches):
-                self._matches[b] = self._match(v.detach(), n, scan)
-            (m_idx, m_q), (s_idx, s_vi) = self._matches[b] if point_to_plane else _NO_PAIRS
+                # the body's normals are fixed with the pairs, as the pairs are (they took a
+                # sixth of a frame's fitting time when recomputed at every evaluation)
+                n = vertex_normals(v.detach()[None], self.faces)[0]
+                m2s, (s_idx, s_vi) = self._match(v.detach(), n, scan)
+                self._matches[b] = (m2s, (s_idx, s_vi), n[s_vi])
+            if point_to_plane:
+                (m_idx, m_q), (s_idx, s_vi), s_normals = self._matches[b]
+            else:
+                (m_idx, m_q), (s_idx, s_vi) = _NO_PAIRS
             if stage.body_to_scan > 0 and len(m_idx):
                 qp = torch.from_numpy(scan.points[m_q]).to(v)
                 qn = torch.from_numpy(scan.normals[m_q]).to(v)
@@ -317,7 +323,7 @@ class Fitter:
                 total = total + stage.body_to_scan * self._per_part(rho, m_idx)
             if stage.scan_to_body > 0 and len(s_idx):
                 sp = torch.from_numpy(scan.points[scan.samples[s_idx]]).to(v)
-                r = ((sp - v[s_vi]) * n[s_vi]).sum(-1) * 100.0  # > 0: scan outside the body
+                r = ((sp - v[s_vi]) * s_normals).sum(-1) * 100.0  # > 0: scan outside the body
                 rho = self._surface_rho(r, s_vi, sigma, stage.clothing_sigma_cm)
                 total = total + stage.scan_to_body * self._per_part(rho, s_vi)
             for weight, key in ((stage.hand_surface, "hands"), (stage.face_surface, "face")):
