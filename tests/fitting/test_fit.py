@@ -7,7 +7,6 @@ import trimesh
 
 from tests.conftest import random_params
 from xavatar.fitting.fit import (
-    OWN_THICKNESS,
     Fitter,
     ScanTarget,
     Stage,
@@ -196,20 +195,6 @@ def test_clothing_thickness_by_hand():
     t = clothing_thickness(depths, bins, min_count=4)
     assert np.isnan(t[:7]).all()  # rings with too few tight vertices stay unknown
     assert clothing_thickness(-np.ones((1, 4)), np.zeros(4, int), min_count=1).max() == 0.0
-    # head vertices (OWN_THICKNESS) keep their own median, however few and however they differ
-    own = np.array([OWN_THICKNESS] * 3)
-    t = clothing_thickness(np.array([[0.2, 2.5, 5.0], [0.4, 2.7, 5.0], [0.3, 2.0, 5.0]]), own,
-                           loose_cm=4.0, min_count=8)  # fmt: skip
-    assert np.allclose(t[:2], [0.3, 2.5]) and np.isnan(t[2])  # hair 4 cm out: one-sided
-
-
-def test_thickness_bins_give_the_head_its_own_depths(anny_body):
-    body = anny_body
-    bins = thickness_bins(body)
-    labels = body.part_labels.numpy()
-    head = body.skinning_weights.numpy().argmax(1) == body.bone_names.index("head")
-    assert ((bins == OWN_THICKNESS) == (head & (labels == 0))).all()
-    assert (bins[labels != 0] == -1).all() and (bins[(labels == 0) & ~head] >= 0).all()
 
 
 def test_known_thickness_centres_the_body_in_its_clothing(anny_body):

@@ -751,22 +751,13 @@ def _bone_segments(body: BodyModel):
     return ja, jb, radius, allowed, idx
 
 
-#: :func:`thickness_bins` value of a vertex whose thickness is its own median depth.
-OWN_THICKNESS = -2
-
-
 def thickness_bins(body: BodyModel, width: float = 0.03, min_length: float = 0.04) -> np.ndarray:
     """(V,) ring of each body-part vertex for :func:`clothing_thickness`: the canonical
     skeleton segment (parent joint → joint, at least ``min_length`` m) nearest to it and its
-    ``width`` (m) slice along that segment; −1 for face and hand vertices, −2
-    (:data:`OWN_THICKNESS`) for the body vertices skinned mostly to the head.  A garment's
+    ``width`` (m) slice along that segment; −1 for face and hand vertices.  A garment's
     thickness changes along a limb (a sleeve ends at the forearm) far more than around it,
     and a ring by nearest segment goes all round (by dominant bone it would not: the front of
-    the chest is skinned to other bones than the back).  Hair does not go all round: on one
-    ring of the head it is centimetres at the back and nothing at the ears and the forehead,
-    so the ring's median pushed the head off the face (quick demo's subject: head 0.47°,
-    0.8 mm from the truth with the face at 0.23 mm); the head is rigid and its face pins it,
-    so each head vertex keeps its own depth."""
+    the chest is skinned to other bones than the back)."""
     v = body.canonical_vertices.detach().cpu().numpy().astype(np.float64)
     joints = body.canonical_joints.detach().cpu().numpy().astype(np.float64)
     on_body = np.flatnonzero(body.part_labels.detach().cpu().numpy() == 0)
@@ -786,10 +777,6 @@ def thickness_bins(body: BodyModel, width: float = 0.03, min_length: float = 0.0
     along = np.floor(s[np.arange(len(p)), seg] * length[seg] / width).astype(np.int64)
     bins = np.full(len(v), -1, np.int64)
     bins[on_body] = offset[seg] + along
-    if "head" in body.bone_names:
-        dominant = body.skinning_weights.detach().cpu().numpy().argmax(1)
-        head = dominant == body.bone_names.index("head")
-        bins[head & (bins >= 0)] = OWN_THICKNESS
     return bins
 
 
@@ -805,8 +792,7 @@ def clothing_thickness(
     a body fitted off-centre in a sleeve reads thin on one side and thick on the other, and
     the ring's median is the sleeve's thickness on both, so the next fit is pulled back to the
     centre.  Face and hand vertices (bin −1) are 0 where their own depth is within
-    ``skin_cm``, else NaN; head vertices (bin −2) keep their own median depth.  Never
-    negative: the body is never fitted outside the scan."""
+    ``skin_cm``, else NaN.  Never negative: the body is never fitted outside the scan."""
     import warnings
 
     with warnings.catch_warnings():  # all-NaN columns: never matched
@@ -814,10 +800,8 @@ def clothing_thickness(
         d = np.nanmedian(np.atleast_2d(depths), axis=0)
     t = np.full(d.shape, np.nan)
     tight = np.isfinite(d) & (d < loose_cm)
-    bare = (bins == -1) & tight & (np.abs(d) < skin_cm)
+    bare = (bins < 0) & tight & (np.abs(d) < skin_cm)
     t[bare] = 0.0
-    own = (bins == OWN_THICKNESS) & tight
-    t[own] = d[own]
     ring = tight & (bins >= 0)
     ids, inverse = np.unique(bins[ring], return_inverse=True)
     members = np.flatnonzero(ring)
