@@ -521,9 +521,13 @@ class Fitter:
         """``stage``'s energy at ``state`` (fresh correspondences; inputs as :meth:`run`):
         what two fits of the same frame are compared by."""
         confidence = torch.where(torch.isfinite(targets).all(-1), confidence, 0.0)
+        return self._fresh_energy(state.detach(), stage, targets, confidence, scans)
+
+    def _fresh_energy(self, state, stage, targets, confidence, scans) -> float:
+        """``stage``'s energy at ``state`` with the scan correspondences matched anew."""
         self._refresh = True
         with torch.no_grad():
-            return float(self.energy(state.detach(), stage, targets, confidence, scans))
+            return float(self.energy(state, stage, targets, confidence, scans))
 
     def _run_stage(self, state, stage, targets, confidence, scans) -> tuple[FitState, dict]:
         unknown = set(stage.free) - set(FREE)
@@ -581,9 +585,7 @@ class Fitter:
         if fit_expression:  # the wall (prior_energy) keeps it near; a step clamp would break
             # L-BFGS's history
             state.expression = (ex @ whiten).detach().clamp(*self.body.expression_fit_range)
-        self._refresh = True
-        with torch.no_grad():
-            last = float(self.energy(state, stage, targets, confidence, scans))
+        last = self._fresh_energy(state, stage, targets, confidence, scans)
         entry = {"stage": stage.name, "energy_start": first, "energy_end": last,
                  "iterations": stage.iterations,
                  "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip

@@ -393,7 +393,7 @@ class Registrar:
                         "seconds": round(time.perf_counter() - t_search, 3)})  # fmt: skip
         state, late = self.fitter.run(state, stages[split:], targets, conf, [scan])
         log += late
-        if clothing and self.config.clothing_thickness:
+        if clothing and c.clothing_thickness:
             state, log = self._fit_in_clothing(state, stages, targets, conf, scan, log)
         with torch.no_grad():
             v, j = self.fitter.pose(state)
@@ -613,20 +613,21 @@ def register_subject(
     for t in takes:
         dst = out / t.split / t.path.name
         head = config.backward_frames + 1  # the frames swept backwards once all are fitted
-        states, reports, kept = [], [], []
+        states, reports, kept = [], [], []  # kept: the targets of the take's first frames
         for i, f in enumerate(t.frames):
             scan, colors = _load_scan(t, f)
             target = registrar.frame_target(scan.vertices.astype(np.float64), scan.faces, colors)
             state, rep = registrar.fit_target(target, states[-1] if states else None)
             states.append(state)
             reports.append(rep)
-            kept.append(target if i < head else None)
             _write_scan(t, f, dst, scan, colors)
-            if i + 1 == head and head > 1:
-                registrar.refit_backward(kept[:head], states, reports)
-                kept = [None] * head
+            if i < head:
+                kept.append(target)
+                if len(kept) == head:
+                    registrar.refit_backward(kept, states, reports)
+                    kept = []
             bar.update(1)
-        if 1 < len(t.frames) < head:  # a short take: sweep what it has
+        if kept:  # a take shorter than the sweep: sweep what it has
             registrar.refit_backward(kept, states, reports)
         for f, state, rep in zip(t.frames, states, reports, strict=True):
             params = registrar.params(state)
