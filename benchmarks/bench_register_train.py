@@ -2,6 +2,7 @@
 
     python benchmarks/bench_register_train.py [--out DIR] [--threads 2]
                                               [--clothing-sigma-cm S] [--name register_train]
+                                              [--reuse] [--set train.KEY=VALUE ...]
 
 The quick demo's subject (skirt) is registered whole by ``xavatar register``'s pipeline with
 the real MediaPipe detector and ``--shape-from`` a minimally clothed take of the same person
@@ -75,6 +76,17 @@ def _registration_cd(subject: Path, gt: Path, root: Path, settings) -> dict:
     return {k: round(float(r["mean"][k]), 4) for k in KEYS if not k.endswith("psnr")}
 
 
+def _override(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` → (KEY, VALUE parsed as JSON where it parses, else the string)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.startswith("train."):
+        sys.exit(f"--set {text!r}: expected train.KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="keep the subjects and runs here")
@@ -82,25 +94,41 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--clothing-sigma-cm", type=float, help="RegisterConfig.clothing_sigma_cm")
     ap.add_argument("--name", default="register_train", help="results file name (no .json)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="take the subjects and registrations kept in --out by an earlier run")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a training override in both arms, e.g. train.prior_scan_frames=12")
     args = ap.parse_args()
+    if args.reuse and args.out is None:
+        ap.error("--reuse needs --out (the folder an earlier run kept)")
     config = RegisterConfig()
     if args.clothing_sigma_cm is not None:
         config.clothing_sigma_cm = args.clothing_sigma_cm
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     settings = demo_settings(quick=True)
+    overrides = dict(_override(kv) for kv in args.set)
+    settings = replace(settings, overrides={**settings.overrides, **overrides})
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         subject, minimal, reg = root / "subject", root / "minimal", root / "registered"
-        synthesize_subject(subject, settings.synth)
-        bare = replace(settings.synth, skirt=False, minimal=True, frames=2, test_frames=2,
-                       train_takes=1, test_takes=1)  # fmt: skip
-        synthesize_subject(minimal, bare)
         detector = MediapipeDetector()
-        start = time.perf_counter()
-        report = register_subject(subject, reg, shape_from=minimal, detector=detector,
-                                  config=config, force=True)  # fmt: skip
-        seconds = time.perf_counter() - start
+        if args.reuse:
+            if not (reg / "register_report.json").is_file():
+                sys.exit(f"--reuse: no registration kept in {root} (run once without --reuse)")
+            report = json.loads((reg / "register_report.json").read_text())
+            seconds = report["seconds"]
+            for made in ("cd_true", "cd_ours", "true_reg", "our_reg"):  # the earlier run's
+                shutil.rmtree(root / made, ignore_errors=True)
+        else:
+            synthesize_subject(subject, settings.synth)
+            bare = replace(settings.synth, skirt=False, minimal=True, frames=2, test_frames=2,
+                           train_takes=1, test_takes=1)  # fmt: skip
+            synthesize_subject(minimal, bare)
+            start = time.perf_counter()
+            report = register_subject(subject, reg, shape_from=minimal, detector=detector,
+                                      config=config, force=True)  # fmt: skip
+            seconds = time.perf_counter() - start
         truth, mine = Subject.open(subject), Subject.open(reg)
         regressor, _ = calibrate_landmarks(open_subject_body(mine, None, None), detector)
         registration = {
@@ -127,7 +155,8 @@ def main() -> None:
                 "same person; X-Avatar trained with the quick demo's settings on the true "
                 "registrations and on ours, animated with the matching test registrations, "
                 "evaluated against the true test scans; 2 threads",
-        "registration": registration, "register_config": config.__dict__,
+        "registration": registration, "register_config": report["config"],
+        "reused_registration": args.reuse, "training_overrides": overrides,
         "avatar_true_registrations": true_arm, "avatar_our_registrations": our_arm,
         "relative_change": change, "within_15_percent": all(v <= 0.15 for v in change.values()),
     }  # fmt: skip

@@ -142,9 +142,13 @@ class TrainConfig:
     prior_fit_every: int = 4
     """With the ``displaced`` geometry prior: every n-th train frame fits its clothing offsets
     (the SMPLX+D fit, before the first step; ~1 s a frame)."""
-    prior_scan_frames: int = 6
+    prior_scan_frames: int = 12
     """With the ``scans`` geometry prior: train scans (evenly spread over the split) carried
-    into the canonical pose and median-combined (~1 s a frame)."""
+    into the canonical pose and median-combined (~1 s a frame).  12 rather than 6: each scan
+    is carried along its frame's registration, so the median also averages registration
+    error out — on our own registrations of the quick demo's subject (issue 13,
+    bench_register_train) 6 → 12 moved the avatar 6.27 / 0.92 / 0.62 → 6.15 / 0.92 / 0.60 mm
+    All / Hands / Face CD, on the true ones 5.40 / 0.85 / 0.52 → 5.46 / 0.85 / 0.55."""
     prior_depth_frames: int = 12
     """With the ``depth`` geometry prior (RGB-D): train depth images (evenly spread over the
     split) fused in the canonical pose; each shows one side of the person, so more than the
