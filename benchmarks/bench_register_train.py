@@ -34,8 +34,9 @@ from xavatar.data.subject_body import open_subject_body
 from xavatar.data.synth.subject import synthesize_subject
 from xavatar.data.xhumans import Subject
 from xavatar.demo import demo_settings, method_config
+from xavatar.errors import XAvatarError
 from xavatar.eval.evaluate import evaluate
-from xavatar.methods import get_method
+from xavatar.methods import get_method, set_fields
 from xavatar.register.calibrate import calibrate_landmarks
 from xavatar.register.config import RegisterConfig
 from xavatar.register.detect import MediapipeDetector
@@ -101,6 +102,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.reuse and args.out is None:
         ap.error("--reuse needs --out (the folder an earlier run kept)")
+    if args.reuse and args.clothing_sigma_cm is not None:
+        ap.error("--clothing-sigma-cm changes the registration, which --reuse does not redo")
     config = RegisterConfig()
     if args.clothing_sigma_cm is not None:
         config.clothing_sigma_cm = args.clothing_sigma_cm
@@ -108,6 +111,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     settings = demo_settings(quick=True)
     overrides = dict(_override(kv) for kv in args.set)
+    try:  # method_config drops names a method lacks; a misspelt --set must not pass silently
+        set_fields(method_config(get_method("xavatar"), settings), overrides)
+    except XAvatarError as e:
+        ap.error(f"--set: {e}")
     settings = replace(settings, overrides={**settings.overrides, **overrides})
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
