@@ -125,3 +125,25 @@ def test_the_default_demo_tests_on_the_quick_demos_scans(tmp_path, anny_body):
 
     fewer = test_scans(2)
     assert len(fewer) == 2 and fewer == test_scans(4)
+
+
+def test_method_overrides_reach_their_method_only():
+    """The default demo slows X-Avatar's geometry and skinning (not its texture) and leaves
+    SNARF's rates alone; a setting the method lacks stops the demo instead of being dropped."""
+    from dataclasses import replace
+
+    from xavatar.demo import demo_settings, method_config
+    from xavatar.errors import XAvatarError
+    from xavatar.methods import METHODS
+
+    settings = demo_settings(quick=False)
+    xa = method_config(METHODS["xavatar"], settings).train
+    snarf = method_config(METHODS["snarf"], settings).train
+    quick_xa = method_config(METHODS["xavatar"], demo_settings(quick=True)).train
+    assert xa.lr == pytest.approx(quick_xa.lr / 4)
+    assert xa.lr * xa.texture_lr_scale == pytest.approx(quick_xa.lr * quick_xa.texture_lr_scale)
+    assert snarf.lr == quick_xa.lr and xa.lr_final == snarf.lr_final == 0.1  # shared: both
+    assert demo_settings(quick=False, rgbd=True).method_overrides == {}
+    bad = replace(settings, method_overrides={"xavatar": {"train.lrr": 1.0}})
+    with pytest.raises(XAvatarError, match="train.lrr"):
+        method_config(METHODS["xavatar"], bad)

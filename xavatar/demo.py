@@ -67,6 +67,9 @@ class DemoSettings:
     overrides: dict = field(default_factory=dict)
     """Config fields changed for every method that has them, as dotted names (e.g.
     {"train.points_per_frame": 500} for both neural methods)."""
+    method_overrides: dict = field(default_factory=dict)
+    """Config fields changed for one method only, applied after ``overrides``: {method name:
+    {dotted name: value}}; a name that method's config lacks is an error."""
     rgbd: bool = False
     """The RGB-D comparison: the neural methods in RGB-D mode (X-Avatar vs PINA), trained on
     the subject's renders (``synth.rgbd`` must be on)."""
@@ -90,8 +93,15 @@ DEMO_PRESETS = {
     # decay costs the late-starting texture 1.5 dB).  Its test scans are the quick demo's (same
     # takes and frame count: synth draws nothing at random for them), so "longer training makes
     # nothing worse" compares the same 12 frames (tests/test_demo.py).
-    "default": DemoSettings(SynthConfig(skirt=True, test_frames=6), steps=400, resolution=256,
-                            overrides={"train.lr_final": 0.1}),
+    # X-Avatar's geometry and skinning at a quarter of the quick rate (2.5e-4), its texture
+    # at the quick rate (2e-3): with the scans prior the extra steps pay in the texture, while
+    # at the quick rate they move the geometry away from its start (the hands and the face
+    # drift; docs/evaluation.md, twelfth pass).  SNARF keeps the shared rate (not measured).
+    "default": DemoSettings(
+        SynthConfig(skirt=True, test_frames=6), steps=400, resolution=256,
+        overrides={"train.lr_final": 0.1},
+        method_overrides={"xavatar": {"train.lr": 2.5e-4, "train.texture_lr_scale": 8.0}},
+    ),
 }
 
 
@@ -105,6 +115,7 @@ RGBD_DEMO_PRESETS = {
         # the colour schedule of the scan demo before issue 11, until measured in RGB-D mode
         overrides={**{k: v for k, v in p.overrides.items() if k != "train.points_per_frame"},
                    "train.rgb_start": {"quick": 75, "default": 150}[name]},
+        method_overrides={},  # the default demo's X-Avatar rates were measured on scans only
         rgbd=True,
     )  # fmt: skip
     for name, p in DEMO_PRESETS.items()
@@ -143,13 +154,14 @@ def _prepare(out: Path, force: bool) -> None:
 def method_config(method, settings: DemoSettings, mode: str = "scan"):
     """A method's config in the demo: its preset of the demo's name (or its default) for
     ``mode``, the demo's step count where it trains in steps, and the demo's overrides where
-    they apply."""
+    they apply, then the demo's overrides of this method (``settings.method_overrides``)."""
     from xavatar.methods import set_fields
 
     preset = settings.preset if settings.preset in method.presets else None
     config = method.config(preset, mode) if mode != "scan" else method.config(preset)
     steps = {"train.steps": settings.steps, "train.val_every": settings.steps}
     set_fields(config, {**steps, **settings.overrides}, strict=False)
+    set_fields(config, settings.method_overrides.get(method.name, {}), strict=True)
     return config
 
 
@@ -327,6 +339,8 @@ def _settings_text(settings: DemoSettings, synth: dict) -> str:
     c = settings.synth
     frames = f"{c.train_takes}×{c.frames} train / {c.test_takes}×{c.test_frames} test frames"
     extra = f", overrides {settings.overrides}" if settings.overrides else ""
+    for name, fields in settings.method_overrides.items():
+        extra += f", {name} only {fields}"
     if settings.rgbd:
         w, h = round(800 * c.image_scale), round(1200 * c.image_scale)
         frames += f", one {w}×{h} RGB-D view per frame (training input); full scans for the metrics"
@@ -340,4 +354,5 @@ def _settings_text(settings: DemoSettings, synth: dict) -> str:
 
 def demo_settings(quick: bool, rgbd: bool = False) -> DemoSettings:
     p = (RGBD_DEMO_PRESETS if rgbd else DEMO_PRESETS)["quick" if quick else "default"]
-    return replace(p, synth=replace(p.synth), overrides=dict(p.overrides))
+    return replace(p, synth=replace(p.synth), overrides=dict(p.overrides),
+                   method_overrides={k: dict(v) for k, v in p.method_overrides.items()})
