@@ -1,0 +1,127 @@
+"""One ablation row: X-Avatar alone on a demo's subject and settings, with changed fields.
+
+Fits X-Avatar with the demo's config (``xavatar.demo.method_config``) plus ``--set`` fields,
+animates the demo's test takes at the demo's resolution (and any ``--resolutions``), evaluates
+them as the demo does, writes the row into benchmarks/results/ablation_quick.json and prints
+the metrics that come out worse than the quick demo's (benchmarks/results/demo_quick.json,
+same 12 test scans in both demos).
+
+    python benchmarks/bench_ablation.py ROW --change "what differs" [--demo quick|default]
+        [--set train.lr=2.5e-4 model.residual_scale_hands=0.0] [--steps N]
+        [--resolutions 192 384] [--out DIR]
+
+``--out DIR`` keeps the subject (DIR/subject, synthesised once and reused) and the runs
+(DIR/arms/ROW).  About 7 minutes a default-demo row on 2 cores, 3 a quick-demo one.
+"""
+
+import argparse
+import ast
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+from xavatar.demo import DEMO_PRESETS, method_config
+from xavatar.methods import METHODS, set_fields
+
+RESULTS = Path(__file__).parent / "results"
+LOWER_IS_BETTER = ("cd", "cd_max")
+
+
+def parse_sets(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        key, text = item.split("=", 1)
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
+
+
+def worse_than(mean: dict, reference: dict) -> list[str]:
+    """The metrics of ``mean`` below ``reference`` (CD and CD-MAX: above)."""
+    worse = []
+    for key, ref in reference.items():
+        if not isinstance(ref, (int, float)) or key not in mean:
+            continue
+        lower = key.split("/")[1] in LOWER_IS_BETTER
+        if (mean[key] > ref) if lower else (mean[key] < ref):
+            worse.append(f"{key} {mean[key]:.4f} vs {ref:.4f}")
+    return worse
+
+
+def main() -> None:
+    from xavatar.animate.animator import animate
+    from xavatar.data.synth.subject import synthesize_subject
+    from xavatar.data.xhumans import Subject
+    from xavatar.eval.evaluate import evaluate
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("row", help="name of the row in ablation_quick.json")
+    ap.add_argument("--change", required=True, help="what the row changes, in words")
+    ap.add_argument("--demo", choices=list(DEMO_PRESETS), default="quick")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--steps", type=int, help="training steps (default: the demo's)")
+    ap.add_argument("--resolutions", nargs="*", type=int, default=[],
+                    help="also mesh and evaluate at these marching-cubes resolutions")  # fmt: skip
+    ap.add_argument("--out", type=Path, help="keep the subject and the runs here")
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    settings = DEMO_PRESETS[args.demo]
+    method = METHODS["xavatar"]
+    config = method_config(method, settings)
+    fields = parse_sets(args.set)
+    if args.steps:
+        fields.update({"train.steps": args.steps, "train.val_every": args.steps})
+    set_fields(config, fields, strict=True)  # a misspelt name stops here
+    reference = json.loads((args.results / "demo_quick.json").read_text())["means"]["X-Avatar"]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out or Path(tmp)
+        subject = root / "subject"
+        if not (subject / ".synthesised").exists():
+            synthesize_subject(subject, settings.synth, force=subject.exists())
+            (subject / ".synthesised").write_text(args.demo)
+        arm = root / "arms" / args.row
+        t0 = time.perf_counter()
+        fit = method.fit(subject, arm / "run", config)
+        train_s = time.perf_counter() - t0
+        takes = Subject.open(subject).all_takes("test")
+        rows = {}
+        for res in [settings.resolution, *args.resolutions]:
+            pred = arm / f"pred{res}"
+            for take in takes:
+                animate(arm / "run", take.path, pred / take.name, resolution=res)
+            ev = evaluate(pred, subject, "test", arm / f"metrics{res}.json",
+                          samples=settings.samples, views=settings.views,
+                          image_size=settings.image_size)  # fmt: skip
+            mean = {k: v for k, v in ev["mean"].items() if isinstance(v, (int, float))}
+            worse = worse_than(mean, reference)
+            name = args.row if res == settings.resolution else f"{args.row}_at{res}"
+            rows[name] = {
+                "change": args.change + ("" if res == settings.resolution
+                                         else f", meshed at {res}^3"),
+                "demo": args.demo, "set": fields, "resolution": res,
+                **{k: round(v, 4) for k, v in mean.items()},
+                "s_per_it": round(fit["s_per_it"], 3), "train_seconds": round(train_s, 1),
+                "worse_than_quick_demo": len(worse),
+            }  # fmt: skip
+            print(f"{name}: All {mean['all/cd']:.3f} Hands {mean['hands/cd']:.3f} "
+                  f"Face {mean['face/cd']:.3f} CD-MAX {mean['all/cd_max']:.1f} "
+                  f"NC {mean['all/nc']:.4f} PSNR {mean['all/psnr']:.2f}; "
+                  f"worse than the quick demo on {len(worse)} of the metrics")  # fmt: skip
+            for line in worse:
+                print("   ", line)
+    path = args.results / "ablation_quick.json"
+    data = json.loads(path.read_text())
+    data["rows"].update(rows)
+    path.write_text(json.dumps(data, indent=2))
+
+
+if __name__ == "__main__":
+    main()
