@@ -10,8 +10,11 @@ same 12 test scans in both demos).
         [--set train.lr=2.5e-4 model.residual_scale_hands=0.0] [--steps N]
         [--resolutions 192 384] [--out DIR]
 
-``--out DIR`` keeps the subject (DIR/subject, synthesised once and reused) and the runs
-(DIR/arms/ROW).  About 7 minutes a default-demo row on 2 cores, 3 a quick-demo one.
+The config is the demo's X-Avatar, ``DemoSettings.method_overrides`` included: ``--demo
+default`` trains at the default demo's 2.5e-4 (rows measured before it, at the quick rate,
+need ``--set train.lr=1e-3 train.texture_lr_scale=2.0``).  ``--out DIR`` keeps the subject
+(DIR/subject_DEMO, synthesised once and reused) and the runs (DIR/arms/ROW; an existing one
+is refused).  About 7 minutes a default-demo row on 2 cores, 3 a quick-demo one.
 """
 
 import argparse
@@ -83,17 +86,19 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
-        subject = root / "subject"
+        subject = root / f"subject_{args.demo}"
         if not (subject / ".synthesised").exists():
             synthesize_subject(subject, settings.synth, force=subject.exists())
             (subject / ".synthesised").write_text(args.demo)
         arm = root / "arms" / args.row
+        if arm.exists():
+            raise SystemExit(f"{arm} exists: pick another row name or remove it")
         t0 = time.perf_counter()
         fit = method.fit(subject, arm / "run", config)
         train_s = time.perf_counter() - t0
         takes = Subject.open(subject).all_takes("test")
         rows = {}
-        for res in [settings.resolution, *args.resolutions]:
+        for res in dict.fromkeys([settings.resolution, *args.resolutions]):
             pred = arm / f"pred{res}"
             for take in takes:
                 animate(arm / "run", take.path, pred / take.name, resolution=res)
@@ -108,7 +113,7 @@ def main() -> None:
                                          else f", meshed at {res}^3"),
                 "demo": args.demo, "set": fields, "resolution": res,
                 **{k: round(v, 4) for k, v in mean.items()},
-                "s_per_it": round(fit["s_per_it"], 3), "train_seconds": round(train_s, 1),
+                "s_per_it": fit.get("s_per_it"), "train_seconds": round(train_s, 1),
                 "worse_than_quick_demo": len(worse),
             }  # fmt: skip
             print(f"{name}: All {mean['all/cd']:.3f} Hands {mean['hands/cd']:.3f} "
@@ -120,7 +125,7 @@ def main() -> None:
     path = args.results / "ablation_quick.json"
     data = json.loads(path.read_text())
     data["rows"].update(rows)
-    path.write_text(json.dumps(data, indent=2))
+    path.write_text(json.dumps(data, indent=1, default=str) + "\n")
 
 
 if __name__ == "__main__":

@@ -147,3 +147,7 @@ def test_method_overrides_reach_their_method_only():
     bad = replace(settings, method_overrides={"xavatar": {"train.lrr": 1.0}})
     with pytest.raises(XAvatarError, match="train.lrr"):
         method_config(METHODS["xavatar"], bad)
+    with pytest.raises(XAvatarError, match="X-Avatar"):  # the display name is no method key
+        method_config(METHODS["xavatar"], replace(settings, method_overrides={"X-Avatar": {}}))
+    settings.method_overrides["xavatar"]["train.lr"] = 1.0  # a copy: the preset stays
+    assert demo_settings(quick=False).method_overrides["xavatar"]["train.lr"] == 2.5e-4

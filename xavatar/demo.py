@@ -155,12 +155,15 @@ def method_config(method, settings: DemoSettings, mode: str = "scan"):
     """A method's config in the demo: its preset of the demo's name (or its default) for
     ``mode``, the demo's step count where it trains in steps, and the demo's overrides where
     they apply, then the demo's overrides of this method (``settings.method_overrides``)."""
-    from xavatar.methods import set_fields
+    from xavatar.methods import METHODS, set_fields
 
     preset = settings.preset if settings.preset in method.presets else None
     config = method.config(preset, mode) if mode != "scan" else method.config(preset)
     steps = {"train.steps": settings.steps, "train.val_every": settings.steps}
     set_fields(config, {**steps, **settings.overrides}, strict=False)
+    unknown = set(settings.method_overrides) - set(METHODS)
+    if unknown:
+        raise XAvatarError(f"method_overrides name no method: {', '.join(sorted(unknown))}")
     set_fields(config, settings.method_overrides.get(method.name, {}), strict=True)
     return config
 
@@ -224,10 +227,12 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     if settings.rgbd and not settings.synth.rgbd:
         raise XAvatarError("the RGB-D demo needs a subject with RGB-D renders (synth.rgbd)")
     out = Path(out)
+    entries = demo_methods(settings)
+    # every config first: a bad override stops the demo before the folder is touched
+    configs = {key: method_config(method, settings, mode) for key, _, method, mode in entries}
     _prepare(out, force)
     (out / MARKER).write_text(json.dumps({"settings": asdict(settings)}, indent=1))
     t_start = time.perf_counter()
-    entries = demo_methods(settings)
     stages = 5 + len(entries)  # synth, one fit per method, animate, evaluate, render, report
     stage = iter(range(1, stages + 1))
 
@@ -253,7 +258,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None, force: bool 
     for key, name, method, mode in entries:
         announce(f"fitting {name} ({'RGB-D: ' if mode == 'rgbd' else ''}{method.description})")
         options = {"mode": mode} if mode != "scan" else {}
-        s = method.fit(subject_dir, runs / key, method_config(method, settings, mode), **options)
+        s = method.fit(subject_dir, runs / key, configs[key], **options)
         t = timings[name]
         t["train_seconds"] = s["seconds"]
         if "steps" in s:  # trained in steps (the neural methods)
