@@ -18,7 +18,6 @@ is refused).  About 7 minutes a default-demo row on 2 cores, 3 a quick-demo one.
 """
 
 import argparse
-import ast
 import json
 import logging
 import tempfile
@@ -26,23 +25,13 @@ import time
 from pathlib import Path
 
 from xavatar.demo import DEMO_PRESETS, method_config
-from xavatar.methods import METHODS, set_fields
+from xavatar.errors import XAvatarError
+from xavatar.eval.report import TABLE_METRICS
+from xavatar.methods import METHODS, parse_field, set_fields
 
 RESULTS = Path(__file__).parent / "results"
-LOWER_IS_BETTER = ("cd", "cd_max")
-
-
-def parse_sets(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
-        key, text = item.split("=", 1)
-        try:
-            out[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            out[key] = text
-    return out
+#: Geometry metrics where lower is better (the report's own table says which).
+LOWER_IS_BETTER = {key for key, _, lower in TABLE_METRICS if lower}
 
 
 def worse_than(mean: dict, reference: dict) -> list[str]:
@@ -78,10 +67,13 @@ def main() -> None:
     settings = DEMO_PRESETS[args.demo]
     method = METHODS["xavatar"]
     config = method_config(method, settings)
-    fields = parse_sets(args.set)
-    if args.steps:
-        fields.update({"train.steps": args.steps, "train.val_every": args.steps})
-    set_fields(config, fields, strict=True)  # a misspelt name stops here
+    try:
+        fields = dict(parse_field(text) for text in args.set)
+        if args.steps:
+            fields.update({"train.steps": args.steps, "train.val_every": args.steps})
+        set_fields(config, fields, strict=True)  # a misspelt name stops here
+    except XAvatarError as e:
+        ap.error(f"--set: {e}")
     reference = json.loads((args.results / "demo_quick.json").read_text())["means"]["X-Avatar"]
 
     with tempfile.TemporaryDirectory() as tmp:

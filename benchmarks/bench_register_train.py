@@ -36,7 +36,7 @@ from xavatar.data.xhumans import Subject
 from xavatar.demo import demo_settings, method_config
 from xavatar.errors import XAvatarError
 from xavatar.eval.evaluate import evaluate
-from xavatar.methods import get_method, set_fields
+from xavatar.methods import get_method, parse_field, set_fields
 from xavatar.register.calibrate import calibrate_landmarks
 from xavatar.register.config import RegisterConfig
 from xavatar.register.detect import MediapipeDetector
@@ -78,14 +78,10 @@ def _registration_cd(subject: Path, gt: Path, root: Path, settings) -> dict:
 
 
 def _override(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` → (KEY, VALUE parsed as JSON where it parses, else the string)."""
-    key, sep, value = text.partition("=")
-    if not sep or not key.startswith("train."):
+    """``train.KEY=VALUE`` → (KEY, VALUE parsed as JSON where it parses, else the string)."""
+    if "=" not in text or not text.startswith("train."):
         sys.exit(f"--set {text!r}: expected train.KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+    return parse_field(text)
 
 
 def main() -> None:

@@ -97,6 +97,19 @@ def test_presets_are_fresh_copies_and_fields_are_settable():
     assert set_fields(a, {"train.nope": 1, "train.lr": 0.1}, strict=False) == ["train.lr"]
 
 
+def test_key_value_overrides_parse_as_json_or_stay_strings():
+    from xavatar.methods import parse_field
+
+    assert parse_field("train.lr=2.5e-4") == ("train.lr", 2.5e-4)
+    assert parse_field("train.registration_starts=false") == ("train.registration_starts", False)
+    assert parse_field("model.voxel_part_res=[32,32,32]") == ("model.voxel_part_res", [32, 32, 32])
+    assert parse_field("train.prior_carry=search") == ("train.prior_carry", "search")
+    assert parse_field("a.b=x=y") == ("a.b", "x=y")  # only the first "=" splits
+    for bad in ("train.lr", "=1"):
+        with pytest.raises(XAvatarError, match="expected KEY=VALUE"):
+            parse_field(bad)
+
+
 if __name__ == "__main__":  # regenerate the golden files
     GOLDEN.mkdir(exist_ok=True)
     for m, p in PRESETS:

@@ -9,7 +9,14 @@ from pathlib import Path
 
 from xavatar.errors import XAvatarError
 from xavatar.methods import smplx_d, snarf, xavatar
-from xavatar.methods.base import Animatable, Method, MethodPreset, PosedMesh, set_fields
+from xavatar.methods.base import (
+    Animatable,
+    Method,
+    MethodPreset,
+    PosedMesh,
+    parse_field,
+    set_fields,
+)
 from xavatar.run import RunRecord, read_run_record
 
 METHODS: dict[str, Method] = {m.name: m for m in (smplx_d.METHOD, snarf.METHOD, xavatar.METHOD)}
@@ -45,5 +52,6 @@ __all__ = [
     "get_method",
     "load_run",
     "run_label",
+    "parse_field",
     "set_fields",
 ]

@@ -13,6 +13,7 @@ Adding a method = one new module defining a :class:`Method` plus one line in
 """
 
 import dataclasses
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -138,3 +139,15 @@ def set_fields(config: Any, overrides: dict[str, Any], strict: bool = True) -> l
         setattr(target, leaf, value)
         done.append(name)
     return done
+
+
+def parse_field(text: str) -> tuple[str, Any]:
+    """``"train.lr=2.5e-4"`` → ("train.lr", 2.5e-4): the value parsed as JSON where it
+    parses, else kept as the string (the ``KEY=VALUE`` form of :func:`set_fields`)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise XAvatarError(f"{text!r}: expected KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
