@@ -20,10 +20,18 @@ def test_minimal_subject_needs_no_offsets(minimal_subject):
     offsets, colors, count, spread = fit_displacements(subject, body)
     assert (count == len(subject.all_takes("train")[0].frames)).all()
     norm = np.linalg.norm(offsets, axis=1)
-    # the scan is the body surface, minus the tongue (226 vertices inside the closed mouth,
-    # whose closest scan point is the mouth cavity a few millimetres away)
-    assert (norm > 2e-4).sum() <= 226 and norm.max() < 0.01
-    assert np.percentile(spread, 99) < 1e-3  # the same offset in every frame
+    # the scan is the body surface minus the tongue (226 vertices inside the closed mouth,
+    # whose closest scan point is the mouth cavity up to ~3 cm away): only they move
+    faces = body.faces.numpy()
+    comps = trimesh.graph.connected_components(
+        trimesh.Trimesh(body.canonical_vertices.numpy(), faces, process=False).edges,
+        nodes=np.arange(body.num_vertices))  # fmt: skip
+    tongue = np.zeros(body.num_vertices, bool)
+    tongue[sorted(comps, key=len)[-2]] = True
+    assert tongue.sum() == 226
+    assert norm[~tongue].max() < 2e-4 and (norm[tongue] > 2e-4).mean() > 0.9
+    assert norm[tongue].max() < 0.04
+    assert np.percentile(spread[~tongue], 99) < 1e-3  # the same offset in every frame
     assert colors.min() >= 0 and colors.max() <= 1 and colors.std() > 0.05  # baked texture
 
 

@@ -98,7 +98,11 @@ class ScanBuilder:
             trimesh.Trimesh(body.canonical_vertices.numpy(), faces, process=False).edges,
             nodes=np.arange(body.num_vertices),
         )
-        tongue = min(comps, key=len)  # components: body, two eyeballs (72), tongue (226)
+        # components: body, tongue (226 vertices), two eyeballs (72 each).  The tongue goes:
+        # it floats in the mouth cavity as a closed solid of its own, which no scanner would
+        # capture and which the occupancy labels would read as a second body.  (Before
+        # 2026-12-24 this took the smallest component, one eyeball, and kept the tongue.)
+        tongue = sorted(comps, key=len)[-2]
         keep_face = ~np.isin(faces, tongue).any(1)
         self.faces = faces[keep_face]
         tc, all_ftc = subject_texcoords(body)
