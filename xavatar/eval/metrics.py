@@ -8,7 +8,13 @@ Per frame, for All / Hands / Face:
   other mesh, over both directions.
 * IoU: ``iou_volume`` — volumetric IoU of occupancy at points sampled uniformly in the union of
   both bounding boxes (what the paper names IoU); ``iou_bbox`` — the official evaluator's
-  axis-aligned bounding-box IoU, reported under its own name.
+  axis-aligned bounding-box IoU, reported under its own name.  For hands and face it is the
+  box IoU of the part's surface samples, and a single draw of samples is too few to rank
+  meshes by (a face holds ~200 of the 10k): on the demo's subject the 12-frame mean of one draw
+  spreads ±0.015 (std), and a perfect mesh scores 0.891 against its own scan — our default
+  avatar 0.887.  So part box IoUs are the mean over ``bbox_draws`` draws of the official
+  statistic (the first is the draw every other metric uses): the same expectation as the
+  official single draw, a quarter of the spread at 16.
 
 Parts: samples of both meshes are labelled by their nearest registration vertex (face: the
 official ``face`` label only, not ``eyes_mouth``); hand (face)
@@ -84,10 +90,37 @@ def nanmean(values) -> float:
     return float(values.mean()) if len(values) else float("nan")
 
 
+#: Draws of surface samples the hand and face box IoUs are averaged over (module docstring).
+BBOX_DRAWS = 16
+
+
+def part_bbox_iou(pred: trimesh.Trimesh, gt: trimesh.Trimesh, tree: cKDTree,
+                  registration_labels: np.ndarray, parts: list[tuple], samples: int,
+                  seed: int, draws: int,
+                  first: tuple[np.ndarray, np.ndarray] | None = None) -> float:  # fmt: skip
+    """The official part box IoU — each mesh's ``samples`` surface samples labelled by their
+    nearest registration vertex (``tree``), box IoU of the samples of each group of labels in
+    ``parts`` (one box per group), mean over the groups — averaged over ``draws`` draws;
+    ``first`` (pred, gt samples) is draw 0 when given."""
+    values = []
+    for k in range(draws):
+        if k == 0 and first is not None:
+            pp, gp = first
+        else:
+            pp = sample_surface(pred, samples, seed + 7919 * k)[0]
+            gp = sample_surface(gt, samples, seed + 7919 * k + 1)[0]
+        lp, lg = registration_labels[tree.query(pp)[1]], registration_labels[tree.query(gp)[1]]
+        values.append(nanmean([bbox_iou(pp[np.isin(lp, group)], gp[np.isin(lg, group)])
+                               for group in parts]))  # fmt: skip
+    return nanmean(values)
+
+
 def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.ndarray | None,
                   registration_labels: np.ndarray | None, samples: int = 10_000, seed: int = 0,
-                  iou_points: int = 100_000) -> dict[str, float]:  # fmt: skip
-    """All metrics of one predicted mesh against its ground-truth scan (metres in, mm out)."""
+                  iou_points: int = 100_000,
+                  bbox_draws: int = BBOX_DRAWS) -> dict[str, float]:  # fmt: skip
+    """All metrics of one predicted mesh against its ground-truth scan (metres in, mm out);
+    ``bbox_draws`` sample draws for the hand and face box IoUs (1: the official single draw)."""
     rng = np.random.default_rng(seed)
     pp, pn = sample_surface(pred, samples, seed)
     gp, gn = sample_surface(gt, samples, seed + 1)
@@ -120,11 +153,15 @@ def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.n
         hp, hg = np.isin(labels_p, hands), np.isin(labels_g, hands)
         iou_v = nanmean([volume_iou(pred, gt, registration[registration_labels == h],
                                        iou_points // 4, rng) for h in hands])  # fmt: skip
-        iou_b = nanmean([bbox_iou(pp[labels_p == h], gp[labels_g == h]) for h in hands])
-        fill("hands", hp, hg, float(iou_v), float(iou_b))
+
+        def box(parts: list[tuple]) -> float:
+            return part_bbox_iou(pred, gt, tree, registration_labels, parts, samples, seed,
+                                 bbox_draws, first=(pp, gp))  # fmt: skip
+
+        fill("hands", hp, hg, float(iou_v), box([(h,) for h in hands]))
         face = FACE_LABELS
         fp, fg = np.isin(labels_p, face), np.isin(labels_g, face)
         region = registration[np.isin(registration_labels, face)]
         fill("face", fp, fg, volume_iou(pred, gt, region, iou_points // 4, rng),
-             bbox_iou(pp[fp], gp[fg]))  # fmt: skip
+             box([face]))  # fmt: skip
     return out
