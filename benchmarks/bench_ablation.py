@@ -9,6 +9,8 @@ same 12 test scans in both demos).
     python benchmarks/bench_ablation.py ROW --change "what differs" [--demo quick|default]
         [--set train.lr=2.5e-4 model.residual_scale_hands=0.0] [--steps N]
         [--resolutions 192 384] [--out DIR]
+    python benchmarks/bench_ablation.py ROW --change "what differs" --run RUN --subject DIR
+        [--resolutions 384]    # re-mesh and evaluate a trained run (a demo's runs/xavatar)
 
 The config is the demo's X-Avatar, ``DemoSettings.method_overrides`` included: ``--demo
 default`` trains at the default demo's 2.5e-4 (rows measured before it, at the quick rate,
@@ -61,6 +63,9 @@ def main() -> None:
     ap.add_argument("--resolutions", nargs="*", type=int, default=[],
                     help="also mesh and evaluate at these marching-cubes resolutions")  # fmt: skip
     ap.add_argument("--out", type=Path, help="keep the subject and the runs here")
+    ap.add_argument("--run", type=Path, help="a trained X-Avatar run to evaluate (no fit)")
+    ap.add_argument("--subject", type=Path,
+                    help="the demo's subject, already synthesised (with --run: the run's)")
     ap.add_argument("--results", type=Path, default=RESULTS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -74,26 +79,36 @@ def main() -> None:
         set_fields(config, fields, strict=True)  # a misspelt name stops here
     except XAvatarError as e:
         ap.error(f"--set: {e}")
+    if args.run and not args.subject:
+        ap.error("--run needs --subject, the subject it was trained on")
+    if args.run and (args.set or args.steps):
+        ap.error("--run evaluates a trained run: --set and --steps do not apply")
     reference = json.loads((args.results / "demo_quick.json").read_text())["means"]["X-Avatar"]
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
-        subject = root / f"subject_{args.demo}"
-        if not (subject / ".synthesised").exists():
+        subject = args.subject or root / f"subject_{args.demo}"
+        if not args.subject and not (subject / ".synthesised").exists():
             synthesize_subject(subject, settings.synth, force=subject.exists())
             (subject / ".synthesised").write_text(args.demo)
         arm = root / "arms" / args.row
         if arm.exists():
             raise SystemExit(f"{arm} exists: pick another row name or remove it")
         t0 = time.perf_counter()
-        fit = method.fit(subject, arm / "run", config)
-        train_s = time.perf_counter() - t0
+        if args.run:
+            run, fit, train_s = args.run, {}, None
+        else:
+            run = arm / "run"
+            fit = method.fit(subject, run, config)
+            train_s = round(time.perf_counter() - t0, 1)
         takes = Subject.open(subject).all_takes("test")
         rows = {}
-        for res in dict.fromkeys([settings.resolution, *args.resolutions]):
+        # a trained run is re-meshed at the --resolutions alone (its demo has the demo's)
+        first = [] if args.run and args.resolutions else [settings.resolution]
+        for res in dict.fromkeys([*first, *args.resolutions]):
             pred = arm / f"pred{res}"
             for take in takes:
-                animate(arm / "run", take.path, pred / take.name, resolution=res)
+                animate(run, take.path, pred / take.name, resolution=res)
             ev = evaluate(pred, subject, "test", arm / f"metrics{res}.json",
                           samples=settings.samples, views=settings.views,
                           image_size=settings.image_size)  # fmt: skip
@@ -104,8 +119,9 @@ def main() -> None:
                 "change": args.change + ("" if res == settings.resolution
                                          else f", meshed at {res}^3"),
                 "demo": args.demo, "set": fields, "resolution": res,
+                **({"run": str(args.run)} if args.run else {}),
                 **{k: round(v, 4) for k, v in mean.items()},
-                "s_per_it": fit.get("s_per_it"), "train_seconds": round(train_s, 1),
+                "s_per_it": fit.get("s_per_it"), "train_seconds": train_s,
                 "worse_than_quick_demo": len(worse),
             }  # fmt: skip
             print(f"{name}: All {mean['all/cd']:.3f} Hands {mean['hands/cd']:.3f} "

@@ -143,6 +143,11 @@ def test_method_overrides_reach_their_method_only():
     assert xa.lr == pytest.approx(quick_xa.lr / 4)
     assert xa.lr * xa.texture_lr_scale == pytest.approx(quick_xa.lr * quick_xa.texture_lr_scale)
     assert snarf.lr == quick_xa.lr and xa.lr_final == snarf.lr_final == 0.1  # shared: both
+    xa_model = method_config(METHODS["xavatar"], settings).model
+    assert xa_model.residual_scale_hands == 0.0  # the hands are the scans prior's
+    assert method_config(METHODS["xavatar"], demo_settings(quick=True)).model \
+        .residual_scale_hands == pytest.approx(0.1)  # fmt: skip
+    assert settings.resolution == 384 and demo_settings(quick=False, rgbd=True).resolution == 256
     assert demo_settings(quick=False, rgbd=True).method_overrides == {}
     bad = replace(settings, method_overrides={"xavatar": {"train.lrr": 1.0}})
     with pytest.raises(XAvatarError, match="train.lrr"):

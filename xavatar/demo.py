@@ -80,7 +80,7 @@ DEMO_PRESETS = {
     # one every synthetic garment is an offset of the body surface, which SMPLX+D reproduces
     # by construction and which would say nothing about the methods.
     # 2-core CPU, ≤ 15 min: a smaller subject (48 train / 12 test frames), short training.
-    # Every implicit method is evaluated at the same resolution (192³ quick, 256³ default):
+    # Every implicit method is evaluated at the same resolution (192³ quick, 384³ default):
     # tracked animation (animate --mode track) makes that affordable.
     "quick": DemoSettings(
         SynthConfig(frames=16, test_frames=6, skirt=True),
@@ -97,10 +97,15 @@ DEMO_PRESETS = {
     # at the quick rate (2e-3): with the scans prior the extra steps pay in the texture, while
     # at the quick rate they move the geometry away from its start (the hands and the face
     # drift; docs/evaluation.md, twelfth pass).  SNARF keeps the shared rate (not measured).
+    # Meshed at 384³ (a 4.7 mm voxel over the canonical box; a finger is 15 mm wide), with
+    # X-Avatar's hands left to the scans prior (residual gain 0, quick preset 0.1): at 384³ the
+    # residual's small bumps on the fingers show (Hands CD 0.80 at 256³ → 0.86 at 384³ with
+    # gain 0.1, 0.57 with gain 0; thirteenth pass).
     "default": DemoSettings(
-        SynthConfig(skirt=True, test_frames=6), steps=400, resolution=256,
+        SynthConfig(skirt=True, test_frames=6), steps=400, resolution=384,
         overrides={"train.lr_final": 0.1},
-        method_overrides={"xavatar": {"train.lr": 2.5e-4, "train.texture_lr_scale": 8.0}},
+        method_overrides={"xavatar": {"train.lr": 2.5e-4, "train.texture_lr_scale": 8.0,
+                                      "model.residual_scale_hands": 0.0}},
     ),
 }
 
@@ -116,6 +121,7 @@ RGBD_DEMO_PRESETS = {
         overrides={**{k: v for k, v in p.overrides.items() if k != "train.points_per_frame"},
                    "train.rgb_start": {"quick": 75, "default": 150}[name]},
         method_overrides={},  # the default demo's X-Avatar rates were measured on scans only
+        resolution={"quick": 192, "default": 256}[name],  # as measured in RGB-D mode
         rgbd=True,
     )  # fmt: skip
     for name, p in DEMO_PRESETS.items()

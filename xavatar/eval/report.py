@@ -11,7 +11,7 @@ import os
 import platform
 from pathlib import Path
 
-from xavatar.eval.metrics import PARTS
+from xavatar.eval.metrics import BBOX_DRAWS, PARTS
 
 #: Column blocks of seed Tab. 7: metric key, heading, whether lower is better.
 TABLE_METRICS = (
@@ -22,6 +22,11 @@ TABLE_METRICS = (
 )
 PART_TITLES = {"all": "All", "hands": "Hands", "face": "Face"}
 
+
+
+#: How the part box IoUs are estimated (xavatar.eval.metrics), stated under the table.
+BBOX_NOTE = (f"for hands and face it is the mean over {BBOX_DRAWS} draws of the surface samples "
+             "(one draw, the official evaluator's, has the same expectation and 4× the spread).")
 
 def hardware() -> dict:
     """What the numbers were measured on."""
@@ -227,8 +232,9 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         "",
         _md_table(header, rows),
         "",
-        "IoU is the official evaluator's axis-aligned bounding-box IoU (what the paper's "
-        "IoU column is). Volumetric IoU (occupancy of uniform samples in both boxes):",
+        f"IoU is the official evaluator's axis-aligned bounding-box IoU (what the paper's "
+        f"IoU column is); {BBOX_NOTE} Volumetric IoU (occupancy of uniform samples in both "
+        "boxes):",
         "",
         _md_table(bheader, brows),
         "",
@@ -283,7 +289,8 @@ def write_report(out: str | Path, results: dict) -> tuple[Path, Path]:
         f"<p>Settings: {html.escape(str(results['settings']))}</p>"
         f"<h2>{html.escape(table_title)}</h2>"
         f"{_html_table(header, rows)}"
-        f"<p>IoU is the official evaluator's bounding-box IoU. Volumetric IoU:</p>"
+        f"<p>IoU is the official evaluator's bounding-box IoU; {html.escape(BBOX_NOTE)} "
+        "Volumetric IoU:</p>"
         f"{_html_table(bheader, brows)}"
         f"{f'<p>{html.escape(texture_text)}</p>' + _html_table(*texture) if texture else ''}"
         f"<h2>The paper's orderings on this run</h2><ul>{items}</ul>"

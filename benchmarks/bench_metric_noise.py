@@ -1,0 +1,97 @@
+"""How noisy the part box IoUs are, and what a perfect mesh scores on them.
+
+The official hand and face IoUs are box IoUs of the part's surface samples (~200 of the 10k
+for the face), so one draw of samples moves them.  For a subject's test scans this measures,
+with :func:`xavatar.eval.metrics.part_bbox_iou`:
+
+* the ceiling: each scan against itself (two independent draws), the score of a perfect mesh;
+* the spread (std over ``--seeds`` seeds) of the 12-frame mean of one draw (the official
+  evaluator) and of ``BBOX_DRAWS`` draws (ours) — for the scans against themselves and, with
+  ``--pred DIR`` (an animate output folder, one sub-folder per test take), for a prediction.
+
+    python benchmarks/bench_metric_noise.py [--demo quick|default] [--pred DIR] [--seeds 8]
+        [--subject DIR]
+
+Writes benchmarks/results/metric_noise.json.  About a minute on 2 cores (plus the subject's
+synthesis, ~15 s, without ``--subject``).
+"""
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def main() -> None:
+    import torch
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from xavatar.body.parts import PartLabel
+    from xavatar.data.params import read_take_params
+    from xavatar.data.subject_body import open_subject_body
+    from xavatar.data.synth.subject import synthesize_subject
+    from xavatar.data.xhumans import Subject, read_scan_pkl
+    from xavatar.demo import DEMO_PRESETS
+    from xavatar.eval.metrics import BBOX_DRAWS, FACE_LABELS, part_bbox_iou
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--demo", choices=list(DEMO_PRESETS), default="default")
+    ap.add_argument("--subject", type=Path, help="a synthesised subject (default: synthesise)")
+    ap.add_argument("--pred", type=Path, help="animated meshes of the test takes")
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    settings = DEMO_PRESETS[args.demo]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.subject
+        if root is None:
+            root = Path(tmp) / "subject"
+            synthesize_subject(root, settings.synth)
+        subject = Subject.open(root)
+        body = open_subject_body(subject, None, None)
+        labels = body.part_labels.numpy()
+        frames = []  # (gt mesh, registration tree, pred mesh or None)
+        for take in subject.all_takes("test"):
+            params = read_take_params(take, body)
+            preds = sorted((args.pred / take.name).glob("*.ply")) if args.pred else []
+            for i, frame in enumerate(take.frames):
+                scan = read_scan_pkl(take.mesh_file(frame))
+                with torch.no_grad():
+                    reg = body(params[i]).vertices[0].numpy()
+                pred = trimesh.load(preds[i], process=False) if preds else None
+                frames.append((trimesh.Trimesh(scan.vertices, scan.faces), cKDTree(reg), pred))
+        groups = {"face": [FACE_LABELS],
+                  "hands": [(PartLabel.LEFT_HAND,), (PartLabel.RIGHT_HAND,)]}  # fmt: skip
+        out = {"demo": args.demo, "frames": len(frames), "samples": settings.samples,
+               "seeds": args.seeds, "bbox_draws": BBOX_DRAWS}  # fmt: skip
+        for who in ["scan_vs_itself"] + (["pred"] if args.pred else []):
+            for part, parts in groups.items():
+                for draws in (1, BBOX_DRAWS):
+                    means = []
+                    for s in range(args.seeds):
+                        values = []
+                        for f, (gt, tree, pred) in enumerate(frames):
+                            # against itself, a scan's two draws still take two seeds
+                            a = gt if who == "scan_vs_itself" else pred
+                            values.append(part_bbox_iou(a, gt, tree, labels, parts,
+                                                        settings.samples, 1000 * s + 17 * f,
+                                                        draws))  # fmt: skip
+                        means.append(float(np.mean(values)))
+                    key = f"{who}/{part}/draws{draws}"
+                    out[key] = {"mean": round(float(np.mean(means)), 4),
+                                "std_of_frame_mean": round(float(np.std(means)), 4)}  # fmt: skip
+                    print(key, out[key])
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    args.results.mkdir(parents=True, exist_ok=True)
+    (args.results / "metric_noise.json").write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
