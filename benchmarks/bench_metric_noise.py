@@ -7,7 +7,9 @@ with :func:`xavatar.eval.metrics.part_bbox_iou`:
 * the ceiling: each scan against itself (two independent draws), the score of a perfect mesh;
 * the spread (std over ``--seeds`` seeds) of the 12-frame mean of one draw (the official
   evaluator) and of ``BBOX_DRAWS`` draws (ours) — for the scans against themselves and, with
-  ``--pred DIR`` (an animate output folder, one sub-folder per test take), for a prediction.
+  ``--pred DIR`` (an animate output folder, one sub-folder per test take), for a prediction;
+* with ``--pred``, where prediction and scan disagree inside the face volume IoU's region
+  (cm³ per frame, by the label of the nearest registration vertex).
 
     python benchmarks/bench_metric_noise.py [--demo quick|default] [--pred DIR] [--seeds 8]
         [--subject DIR]
@@ -88,6 +90,24 @@ def main() -> None:
                     out[key] = {"mean": round(float(np.mean(means)), 4),
                                 "std_of_frame_mean": round(float(np.std(means)), 4)}  # fmt: skip
                     print(key, out[key])
+        if args.pred:  # where prediction and scan disagree in the face IoU's region
+            # the region of xavatar.eval.metrics.volume_iou: face registration vertices + 2 cm
+            volumes: dict[str, float] = {}
+            for f, (gt, tree, pred) in enumerate(frames):
+                reg = tree.data
+                region = reg[np.isin(labels, FACE_LABELS)]
+                lo, hi = region.min(0) - 0.02, region.max(0) + 0.02
+                pts = np.random.default_rng(f).uniform(lo, hi, (50_000, 3))
+                a, b = pred.ray.contains_points(pts), gt.ray.contains_points(pts)
+                cm3 = float(np.prod(hi - lo)) * 1e6 / len(pts) / len(frames)
+                near = labels[tree.query(pts)[1]]
+                for name, mask in (("pred_only", a & ~b), ("scan_only", ~a & b)):
+                    for label in np.unique(near[mask]):
+                        key = f"{name}/{PartLabel(label).name.lower()}"
+                        volumes[key] = volumes.get(key, 0.0) + (mask & (near == label)).sum() * cm3
+            out["face_region_disagreement_cm3_per_frame"] = {
+                k: round(v, 2) for k, v in sorted(volumes.items())}  # fmt: skip
+            print(out["face_region_disagreement_cm3_per_frame"])
     out["seconds"] = round(time.perf_counter() - t0, 1)
     args.results.mkdir(parents=True, exist_ok=True)
     (args.results / "metric_noise.json").write_text(json.dumps(out, indent=1) + "\n")
