@@ -11,10 +11,11 @@ Per frame, for All / Hands / Face:
   axis-aligned bounding-box IoU, reported under its own name.  For hands and face it is the
   box IoU of the part's surface samples, and a single draw of samples is too few to rank
   meshes by (a face holds ~200 of the 10k): on the demo's subject the 12-frame mean of one draw
-  spreads ±0.015 (std), and a perfect mesh scores 0.891 against its own scan — our default
-  avatar 0.887.  So part box IoUs are the mean over ``bbox_draws`` draws of the official
-  statistic (the first is the draw every other metric uses): the same expectation as the
-  official single draw, a quarter of the spread at 16.
+  spreads 0.005–0.007 (std over seeds; benchmarks/bench_metric_noise.py), while a perfect mesh
+  scores 0.890 against its own scan and the default demo's avatar 0.891.  So part box IoUs are
+  the mean over ``bbox_draws`` draws of the official statistic (the first is the draw every
+  other metric uses): the same expectation as the official single draw, about a third of the
+  spread at 16 (measured: 0.0025 on the face).
 
 Parts: samples of both meshes are labelled by their nearest registration vertex (face: the
 official ``face`` label only, not ``eyes_mouth``); hand (face)

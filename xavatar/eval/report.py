@@ -26,7 +26,7 @@ PART_TITLES = {"all": "All", "hands": "Hands", "face": "Face"}
 
 #: How the part box IoUs are estimated (xavatar.eval.metrics), stated under the table.
 BBOX_NOTE = (f"for hands and face it is the mean over {BBOX_DRAWS} draws of the surface samples "
-             "(one draw, the official evaluator's, has the same expectation and 4× the spread).")
+             "(one draw, the official evaluator's, has the same expectation and 2–3× the spread).")
 
 def hardware() -> dict:
     """What the numbers were measured on."""
