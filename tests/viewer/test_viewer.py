@@ -152,7 +152,9 @@ def test_toggles_colours_skeleton_ground_truth_and_export(viewer, tmp_path):
     assert viewer.server.scene._handle_from_node_name.get("/skeleton0") is None
     files = viewer.export_ply(tmp_path)
     (name,) = files
-    mesh = trimesh.load(tmp_path / name)
+    # unprocessed: SMPLX+D's tongue vertices may share a closest scan point, which a merge
+    # would fold into one
+    mesh = trimesh.load(tmp_path / name, process=False)
     assert len(mesh.vertices) == len(viewer.meshes[0].vertices)
 
 
