@@ -16,7 +16,8 @@ The config is the demo's X-Avatar, ``DemoSettings.method_overrides`` included: `
 default`` trains at the default demo's 2.5e-4 (rows measured before it, at the quick rate,
 need ``--set train.lr=1e-3 train.texture_lr_scale=2.0``).  ``--out DIR`` keeps the subject
 (DIR/subject_DEMO, synthesised once and reused) and the runs (DIR/arms/ROW; an existing one
-is refused).  About 7 minutes a default-demo row on 2 cores, 3 a quick-demo one.
+is refused).  About 7 minutes a default-demo row on 2 cores (measured at 256³, on a slower
+machine hour), 3 a quick-demo one.
 """
 
 import argparse
@@ -57,7 +58,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("row", help="name of the row in ablation_quick.json")
     ap.add_argument("--change", required=True, help="what the row changes, in words")
-    ap.add_argument("--demo", choices=list(DEMO_PRESETS), default="quick")
+    ap.add_argument("--demo", choices=list(DEMO_PRESETS),
+                    help="the demo whose subject and settings to use (default: quick; with "
+                         "--run: required)")  # fmt: skip
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--steps", type=int, help="training steps (default: the demo's)")
     ap.add_argument("--resolutions", nargs="*", type=int, default=[],
@@ -69,6 +72,9 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=RESULTS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.run and args.demo is None:
+        ap.error("--run needs --demo: the resolution and sizes of the demo the run came from")
+    args.demo = args.demo or "quick"
     settings = DEMO_PRESETS[args.demo]
     method = METHODS["xavatar"]
     config = method_config(method, settings)
@@ -83,6 +89,15 @@ def main() -> None:
         ap.error("--run needs --subject, the subject it was trained on")
     if args.run and (args.set or args.steps):
         ap.error("--run evaluates a trained run: --set and --steps do not apply")
+    if args.run:
+        from xavatar.run import read_run_record
+
+        try:
+            record = read_run_record(args.run)
+        except XAvatarError as e:
+            ap.error(f"--run: {e}")
+        if record.method != "xavatar":
+            ap.error(f"--run {args.run} is a {record.method} run, not an X-Avatar one")
     reference = json.loads((args.results / "demo_quick.json").read_text())["means"]["X-Avatar"]
 
     with tempfile.TemporaryDirectory() as tmp:

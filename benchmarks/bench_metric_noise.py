@@ -2,7 +2,7 @@
 
 The official hand and face IoUs are box IoUs of the part's surface samples (~200 of the 10k
 for the face), so one draw of samples moves them.  For a subject's test scans this measures,
-with :func:`xavatar.eval.metrics.part_bbox_iou`:
+with :func:`xavatar.eval.metrics.part_bbox_ious`:
 
 * the ceiling: each scan against itself (two independent draws), the score of a perfect mesh;
 * the spread (std over ``--seeds`` seeds) of the 12-frame mean of one draw (the official
@@ -14,8 +14,9 @@ with :func:`xavatar.eval.metrics.part_bbox_iou`:
     python benchmarks/bench_metric_noise.py [--demo quick|default] [--pred DIR] [--seeds 8]
         [--subject DIR]
 
-Writes benchmarks/results/metric_noise.json.  About a minute on 2 cores (plus the subject's
-synthesis, ~15 s, without ``--subject``).
+Writes benchmarks/results/metric_noise.json.  About 1.5 minutes on 2 cores, 3 with ``--pred``
+(plus the subject's synthesis, ~15 s, without ``--subject``).  The spreads are standard
+deviations over ``--seeds`` seeds, themselves noisy at 8.
 """
 
 import argparse
@@ -40,7 +41,7 @@ def main() -> None:
     from xavatar.data.synth.subject import synthesize_subject
     from xavatar.data.xhumans import Subject, read_scan_pkl
     from xavatar.demo import DEMO_PRESETS
-    from xavatar.eval.metrics import BBOX_DRAWS, FACE_LABELS, part_bbox_iou
+    from xavatar.eval.metrics import BBOX_DRAWS, FACE_LABELS, part_bbox_ious
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--demo", choices=list(DEMO_PRESETS), default="default")
@@ -49,6 +50,10 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--results", type=Path, default=RESULTS)
     args = ap.parse_args()
+    if args.seeds < 2:
+        ap.error("--seeds must be ≥ 2 (the spread is a standard deviation over seeds)")
+    if args.pred and not args.pred.is_dir():
+        ap.error(f"--pred {args.pred} is not a folder")
     settings = DEMO_PRESETS[args.demo]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,7 +67,10 @@ def main() -> None:
         frames = []  # (gt mesh, registration tree, pred mesh or None)
         for take in subject.all_takes("test"):
             params = read_take_params(take, body)
-            preds = sorted((args.pred / take.name).glob("*.ply")) if args.pred else []
+            preds = sorted((args.pred / take.name).glob("*_def.ply")) if args.pred else []
+            if args.pred and len(preds) != len(take.frames):
+                raise SystemExit(f"{args.pred / take.name}: {len(preds)} *_def.ply meshes for "
+                                 f"{len(take.frames)} test frames")  # fmt: skip
             for i, frame in enumerate(take.frames):
                 scan = read_scan_pkl(take.mesh_file(frame))
                 with torch.no_grad():
@@ -82,9 +90,9 @@ def main() -> None:
                         for f, (gt, tree, pred) in enumerate(frames):
                             # against itself, a scan's two draws still take two seeds
                             a = gt if who == "scan_vs_itself" else pred
-                            values.append(part_bbox_iou(a, gt, tree, labels, parts,
-                                                        settings.samples, 1000 * s + 17 * f,
-                                                        draws))  # fmt: skip
+                            values.append(part_bbox_ious(a, gt, tree, labels, {part: parts},
+                                                         settings.samples, 1000 * s + 17 * f,
+                                                         draws)[part])  # fmt: skip
                         means.append(float(np.mean(values)))
                     key = f"{who}/{part}/draws{draws}"
                     out[key] = {"mean": round(float(np.mean(means)), 4),

@@ -128,8 +128,10 @@ def test_the_default_demo_tests_on_the_quick_demos_scans(tmp_path, anny_body):
 
 
 def test_method_overrides_reach_their_method_only():
-    """The default demo slows X-Avatar's geometry and skinning (not its texture) and leaves
-    SNARF's rates alone; a setting the method lacks stops the demo instead of being dropped."""
+    """The default demo slows X-Avatar's geometry and skinning (not its texture), leaves its
+    hands to the scans prior and SNARF's rates alone, and meshes at 384³ (its RGB-D twin at the
+    256³ it was measured at); a setting the method lacks stops the demo instead of being
+    dropped."""
     from dataclasses import replace
 
     from xavatar.demo import demo_settings, method_config
@@ -145,8 +147,8 @@ def test_method_overrides_reach_their_method_only():
     assert snarf.lr == quick_xa.lr and xa.lr_final == snarf.lr_final == 0.1  # shared: both
     xa_model = method_config(METHODS["xavatar"], settings).model
     assert xa_model.residual_scale_hands == 0.0  # the hands are the scans prior's
-    assert method_config(METHODS["xavatar"], demo_settings(quick=True)).model \
-        .residual_scale_hands == pytest.approx(0.1)  # fmt: skip
+    quick_model = method_config(METHODS["xavatar"], demo_settings(quick=True)).model
+    assert quick_model.residual_scale_hands == pytest.approx(0.1)
     assert settings.resolution == 384 and demo_settings(quick=False, rgbd=True).resolution == 256
     assert demo_settings(quick=False, rgbd=True).method_overrides == {}
     bad = replace(settings, method_overrides={"xavatar": {"train.lrr": 1.0}})

@@ -70,8 +70,8 @@ def demo(
     Synthesises a clothed, textured subject, fits SMPLX+D, trains X-Avatar and SNARF, animates
     all three on the unseen test takes, evaluates them (CD / CD-MAX / NC / IoU for All, Hands,
     Face) and writes OUT/report.md and OUT/report.html: the table in the layout of the paper's
-    Tab. 7, renders beside the ground truth, timings and the hardware.  About 60 min on a
-    2-core CPU; --quick about 15 min.
+    Tab. 7, renders beside the ground truth, timings and the hardware.  About 15–30 min on a
+    2-core CPU (budget 60); --quick 5–15 min.
 
     Args:
         out: output folder (a folder of an earlier demo is refreshed; any other non-empty

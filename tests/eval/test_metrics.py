@@ -65,27 +65,39 @@ def test_face_metrics_use_the_official_face_label_only():
 
 
 def test_part_box_iou_is_the_official_statistic_averaged_over_draws():
-    """Draw 0 is the official single draw (hand-computed here); more draws average further
-    draws of the same statistic, which narrows its spread over seeds."""
+    """Draw 0 is the official single draw (hand-computed here: one box per hand, their mean;
+    one box for the face); more draws average further draws of the same statistic, which
+    narrows its spread over seeds."""
     from scipy.spatial import cKDTree
 
-    from xavatar.eval.metrics import sample_surface
+    from xavatar.eval.metrics import part_bbox_ious, sample_surface
 
     gt = _sphere(0.3)
     pred = _sphere(0.302)
     reg = np.asarray(gt.vertices)
     labels = np.full(len(reg), int(PartLabel.BODY))
     labels[reg[:, 1] > 0.25] = PartLabel.FACE  # a small cap: few samples, a noisy box
+    labels[reg[:, 0] > 0.25] = PartLabel.LEFT_HAND
+    labels[reg[:, 0] < -0.25] = PartLabel.RIGHT_HAND
     one = frame_metrics(pred, gt, reg, labels, samples=2000, seed=3, iou_points=1000,
                         bbox_draws=1)  # fmt: skip
     pp, gp = sample_surface(pred, 2000, 3)[0], sample_surface(gt, 2000, 4)[0]
     tree = cKDTree(reg)
-    fp = labels[tree.query(pp)[1]] == PartLabel.FACE
-    fg = labels[tree.query(gp)[1]] == PartLabel.FACE
-    assert one["face/iou_bbox"] == pytest.approx(bbox_iou(pp[fp], gp[fg]), abs=1e-12)
+    lp, lg = labels[tree.query(pp)[1]], labels[tree.query(gp)[1]]
+
+    def box(label):
+        return bbox_iou(pp[lp == label], gp[lg == label])
+
+    assert one["face/iou_bbox"] == pytest.approx(box(PartLabel.FACE), abs=1e-12)
+    hands = (box(PartLabel.LEFT_HAND) + box(PartLabel.RIGHT_HAND)) / 2
+    assert one["hands/iou_bbox"] == pytest.approx(hands, abs=1e-12)
+    # even seeds only: a scan's draw (seed + 1) must not be the next prediction's draw
+    seeds = range(0, 24, 2)
     single = [frame_metrics(pred, gt, reg, labels, samples=2000, seed=s, iou_points=1000,
-                            bbox_draws=1)["face/iou_bbox"] for s in range(12)]  # fmt: skip
+                            bbox_draws=1)["face/iou_bbox"] for s in seeds]  # fmt: skip
     many = [frame_metrics(pred, gt, reg, labels, samples=2000, seed=s, iou_points=1000,
-                          bbox_draws=8)["face/iou_bbox"] for s in range(12)]  # fmt: skip
+                          bbox_draws=8)["face/iou_bbox"] for s in seeds]  # fmt: skip
     assert np.std(many) < 0.6 * np.std(single)
-    assert abs(np.mean(many) - np.mean(single)) < 3 * np.std(single) / np.sqrt(12)
+    assert abs(np.mean(many) - np.mean(single)) < 3 * np.std(single) / np.sqrt(len(single))
+    with pytest.raises(ValueError, match="draws"):
+        part_bbox_ious(pred, gt, tree, labels, {"face": [(PartLabel.FACE,)]}, 100, 0, 0)

@@ -6,16 +6,17 @@ Per frame, for All / Hands / Face:
   samples per mesh; CD-MAX (mm): mean of the two directional maxima.
 * NC: mean |cos| between each sample's face normal and the normal of the closest face on the
   other mesh, over both directions.
-* IoU: ``iou_volume`` — volumetric IoU of occupancy at points sampled uniformly in the union of
-  both bounding boxes (what the paper names IoU); ``iou_bbox`` — the official evaluator's
-  axis-aligned bounding-box IoU, reported under its own name.  For hands and face it is the
-  box IoU of the part's surface samples, and a single draw of samples is too few to rank
-  meshes by (a face holds ~200 of the 10k): on the demo's subject the 12-frame mean of one draw
-  spreads 0.005–0.007 (std over seeds; benchmarks/bench_metric_noise.py), while a perfect mesh
-  scores 0.890 against its own scan and the default demo's avatar 0.891.  So part box IoUs are
-  the mean over ``bbox_draws`` draws of the official statistic (the first is the draw every
-  other metric uses): the same expectation as the official single draw, about a third of the
-  spread at 16 (measured: 0.0025 on the face).
+* IoU: ``iou_bbox`` — the official evaluator's axis-aligned bounding-box IoU, what the paper's
+  IoU column is (the report's Tab. 7 table); ``iou_volume`` — volumetric IoU of occupancy at
+  points sampled uniformly in the union of both bounding boxes, reported under its own name.
+  For hands and face the box IoU is that of the part's surface samples, and a single draw of
+  samples is too few to rank meshes by (a face holds ~200 of the 10k): on the demo's subject
+  the 12-frame mean of one draw spreads 0.005–0.007 (std over seeds;
+  benchmarks/bench_metric_noise.py), while a perfect mesh scores 0.890 against its own scan
+  and the default demo's avatar 0.891.  So part box IoUs are the mean over ``bbox_draws``
+  independent draws of the official statistic (the first is the draw every other metric
+  uses): the same expectation as the official single draw and, at 16, a quarter of its
+  spread by construction (measured with 8 seeds: 2–11× less).
 
 Parts: samples of both meshes are labelled by their nearest registration vertex (face: the
 official ``face`` label only, not ``eyes_mouth``); hand (face)
@@ -95,25 +96,30 @@ def nanmean(values) -> float:
 BBOX_DRAWS = 16
 
 
-def part_bbox_iou(pred: trimesh.Trimesh, gt: trimesh.Trimesh, tree: cKDTree,
-                  registration_labels: np.ndarray, parts: list[tuple], samples: int,
-                  seed: int, draws: int,
-                  first: tuple[np.ndarray, np.ndarray] | None = None) -> float:  # fmt: skip
-    """The official part box IoU — each mesh's ``samples`` surface samples labelled by their
-    nearest registration vertex (``tree``), box IoU of the samples of each group of labels in
-    ``parts`` (one box per group), mean over the groups — averaged over ``draws`` draws;
-    ``first`` (pred, gt samples) is draw 0 when given."""
-    values = []
+def part_bbox_ious(pred: trimesh.Trimesh, gt: trimesh.Trimesh, tree: cKDTree,
+                   registration_labels: np.ndarray, groups: dict[str, list[tuple]],
+                   samples: int, seed: int, draws: int,
+                   first: tuple[np.ndarray, ...] | None = None) -> dict[str, float]:  # fmt: skip
+    """The official part box IoUs — each mesh's ``samples`` surface samples labelled by their
+    nearest registration vertex (``tree``); per part of ``groups`` ({part: [labels, ...]}) the
+    box IoU of the samples of each group of labels (one box per group) — each averaged over
+    ``draws`` draws, then over the part's groups.  ``first`` (pred samples, gt samples, pred
+    labels, gt labels) is draw 0 when given."""
+    if draws < 1:
+        raise ValueError(f"draws must be ≥ 1, got {draws}")
+    values = {part: [[] for _ in lists] for part, lists in groups.items()}
     for k in range(draws):
         if k == 0 and first is not None:
-            pp, gp = first
+            pp, gp, lp, lg = first
         else:
             pp = sample_surface(pred, samples, seed + 7919 * k)[0]
             gp = sample_surface(gt, samples, seed + 7919 * k + 1)[0]
-        lp, lg = registration_labels[tree.query(pp)[1]], registration_labels[tree.query(gp)[1]]
-        values.append(nanmean([bbox_iou(pp[np.isin(lp, group)], gp[np.isin(lg, group)])
-                               for group in parts]))  # fmt: skip
-    return nanmean(values)
+            lp = registration_labels[tree.query(pp)[1]]
+            lg = registration_labels[tree.query(gp)[1]]
+        for part, lists in groups.items():
+            for j, labels in enumerate(lists):
+                values[part][j].append(bbox_iou(pp[np.isin(lp, labels)], gp[np.isin(lg, labels)]))
+    return {part: nanmean([nanmean(v) for v in per]) for part, per in values.items()}
 
 
 def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.ndarray | None,
@@ -154,15 +160,14 @@ def frame_metrics(pred: trimesh.Trimesh, gt: trimesh.Trimesh, registration: np.n
         hp, hg = np.isin(labels_p, hands), np.isin(labels_g, hands)
         iou_v = nanmean([volume_iou(pred, gt, registration[registration_labels == h],
                                        iou_points // 4, rng) for h in hands])  # fmt: skip
-
-        def box(parts: list[tuple]) -> float:
-            return part_bbox_iou(pred, gt, tree, registration_labels, parts, samples, seed,
-                                 bbox_draws, first=(pp, gp))  # fmt: skip
-
-        fill("hands", hp, hg, float(iou_v), box([(h,) for h in hands]))
+        # one box per hand (then their mean), one box for the face labels
+        groups = {"hands": [(h,) for h in hands], "face": [FACE_LABELS]}
+        boxes = part_bbox_ious(pred, gt, tree, registration_labels, groups, samples, seed,
+                               bbox_draws, first=(pp, gp, labels_p, labels_g))  # fmt: skip
+        fill("hands", hp, hg, float(iou_v), boxes["hands"])
         face = FACE_LABELS
         fp, fg = np.isin(labels_p, face), np.isin(labels_g, face)
         region = registration[np.isin(registration_labels, face)]
         fill("face", fp, fg, volume_iou(pred, gt, region, iou_points // 4, rng),
-             box([face]))  # fmt: skip
+             boxes["face"])  # fmt: skip
     return out

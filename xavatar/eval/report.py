@@ -21,12 +21,11 @@ TABLE_METRICS = (
     ("iou_bbox", "IoU (bbox) ↑", False),
 )
 PART_TITLES = {"all": "All", "hands": "Hands", "face": "Face"}
-
-
-
 #: How the part box IoUs are estimated (xavatar.eval.metrics), stated under the table.
-BBOX_NOTE = (f"for hands and face it is the mean over {BBOX_DRAWS} draws of the surface samples "
-             "(one draw, the official evaluator's, has the same expectation and 2–3× the spread).")
+BBOX_NOTE = (f"for hands and face it is the mean over {BBOX_DRAWS} independent draws of the "
+             "surface samples (one draw, the official evaluator's, has the same expectation "
+             f"and {BBOX_DRAWS ** 0.5:.0f}× the spread).")  # fmt: skip
+
 
 def hardware() -> dict:
     """What the numbers were measured on."""

@@ -100,9 +100,12 @@ class ScanBuilder:
         )
         # components: body, tongue (226 vertices), two eyeballs (72 each).  The tongue goes:
         # it floats in the mouth cavity as a closed solid of its own, which no scanner would
-        # capture and which the occupancy labels would read as a second body.  (Before
-        # 2026-12-24 this took the smallest component, one eyeball, and kept the tongue.)
-        tongue = sorted(comps, key=len)[-2]
+        # capture and which the occupancy labels would read as a second body.
+        sizes = sorted(len(c) for c in comps)
+        if sizes[:3] != [72, 72, 226] or len(sizes) != 4:
+            raise XAvatarError(f"unexpected Anny topology: components of {sizes} vertices "
+                               "(body, tongue 226, eyeballs 72 and 72 expected)")  # fmt: skip
+        tongue = next(c for c in comps if len(c) == 226)
         keep_face = ~np.isin(faces, tongue).any(1)
         self.faces = faces[keep_face]
         tc, all_ftc = subject_texcoords(body)
