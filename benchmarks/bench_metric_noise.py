@@ -14,7 +14,7 @@ with :func:`xavatar.eval.metrics.part_bbox_ious`:
     python benchmarks/bench_metric_noise.py [--demo quick|default] [--pred DIR] [--seeds 8]
         [--subject DIR]
 
-Writes benchmarks/results/metric_noise.json.  About 1.5 minutes on 2 cores, 3 with ``--pred``
+Writes benchmarks/results/metric_noise.json.  About a minute on 2 cores, 1.5 with ``--pred``
 (plus the subject's synthesis, ~15 s, without ``--subject``).  The spreads are standard
 deviations over ``--seeds`` seeds, themselves noisy at 8.
 """
@@ -31,17 +31,17 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main() -> None:
-    import torch
     import trimesh
     from scipy.spatial import cKDTree
 
     from xavatar.body.parts import PartLabel
-    from xavatar.data.params import read_take_params
     from xavatar.data.subject_body import open_subject_body
     from xavatar.data.synth.subject import synthesize_subject
     from xavatar.data.xhumans import Subject, read_scan_pkl
     from xavatar.demo import DEMO_PRESETS
-    from xavatar.eval.metrics import BBOX_DRAWS, FACE_LABELS, part_bbox_ious
+    from xavatar.errors import XAvatarError
+    from xavatar.eval.evaluate import pred_files, registration_vertices
+    from xavatar.eval.metrics import BBOX_DRAWS, FACE_LABELS, part_bbox_ious, region_box
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--demo", choices=list(DEMO_PRESETS), default="default")
@@ -64,47 +64,46 @@ def main() -> None:
         subject = Subject.open(root)
         body = open_subject_body(subject, None, None)
         labels = body.part_labels.numpy()
+        takes = subject.all_takes("test")
+        try:
+            preds = pred_files(args.pred, takes) if args.pred else {}
+        except XAvatarError as e:
+            ap.error(f"--pred: {e}")
         frames = []  # (gt mesh, registration tree, pred mesh or None)
-        for take in subject.all_takes("test"):
-            params = read_take_params(take, body)
-            preds = sorted((args.pred / take.name).glob("*_def.ply")) if args.pred else []
-            if args.pred and len(preds) != len(take.frames):
-                raise SystemExit(f"{args.pred / take.name}: {len(preds)} *_def.ply meshes for "
-                                 f"{len(take.frames)} test frames")  # fmt: skip
+        for take in takes:
             for i, frame in enumerate(take.frames):
                 scan = read_scan_pkl(take.mesh_file(frame))
-                with torch.no_grad():
-                    reg = body(params[i]).vertices[0].numpy()
-                pred = trimesh.load(preds[i], process=False) if preds else None
+                reg = registration_vertices(take, frame, body)
+                pred = trimesh.load(preds[take.name][i], process=False) if preds else None
                 frames.append((trimesh.Trimesh(scan.vertices, scan.faces), cKDTree(reg), pred))
         groups = {"face": [FACE_LABELS],
                   "hands": [(PartLabel.LEFT_HAND,), (PartLabel.RIGHT_HAND,)]}  # fmt: skip
         out = {"demo": args.demo, "frames": len(frames), "samples": settings.samples,
                "seeds": args.seeds, "bbox_draws": BBOX_DRAWS}  # fmt: skip
         for who in ["scan_vs_itself"] + (["pred"] if args.pred else []):
-            for part, parts in groups.items():
-                for draws in (1, BBOX_DRAWS):
-                    means = []
-                    for s in range(args.seeds):
-                        values = []
-                        for f, (gt, tree, pred) in enumerate(frames):
-                            # against itself, a scan's two draws still take two seeds
-                            a = gt if who == "scan_vs_itself" else pred
-                            values.append(part_bbox_ious(a, gt, tree, labels, {part: parts},
-                                                         settings.samples, 1000 * s + 17 * f,
-                                                         draws)[part])  # fmt: skip
-                        means.append(float(np.mean(values)))
+            for draws in (1, BBOX_DRAWS):
+                means = {part: [] for part in groups}  # per part, one 12-frame mean per seed
+                for s in range(args.seeds):
+                    values = {part: [] for part in groups}
+                    for f, (gt, tree, pred) in enumerate(frames):
+                        # against itself, a scan's two draws still take two seeds
+                        a = gt if who == "scan_vs_itself" else pred
+                        boxes = part_bbox_ious(a, gt, tree, labels, groups, settings.samples,
+                                               1000 * s + 17 * f, draws)  # fmt: skip
+                        for part in groups:
+                            values[part].append(boxes[part])
+                    for part in groups:
+                        means[part].append(float(np.mean(values[part])))
+                for part in groups:
                     key = f"{who}/{part}/draws{draws}"
-                    out[key] = {"mean": round(float(np.mean(means)), 4),
-                                "std_of_frame_mean": round(float(np.std(means)), 4)}  # fmt: skip
+                    spread = float(np.std(means[part]))
+                    out[key] = {"mean": round(float(np.mean(means[part])), 4),
+                                "std_of_frame_mean": round(spread, 4)}  # fmt: skip
                     print(key, out[key])
         if args.pred:  # where prediction and scan disagree in the face IoU's region
-            # the region of xavatar.eval.metrics.volume_iou: face registration vertices + 2 cm
             volumes: dict[str, float] = {}
             for f, (gt, tree, pred) in enumerate(frames):
-                reg = tree.data
-                region = reg[np.isin(labels, FACE_LABELS)]
-                lo, hi = region.min(0) - 0.02, region.max(0) + 0.02
+                lo, hi = region_box(tree.data[np.isin(labels, FACE_LABELS)])  # volume_iou's
                 pts = np.random.default_rng(f).uniform(lo, hi, (50_000, 3))
                 a, b = pred.ray.contains_points(pts), gt.ray.contains_points(pts)
                 cm3 = float(np.prod(hi - lo)) * 1e6 / len(pts) / len(frames)

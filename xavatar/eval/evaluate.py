@@ -24,7 +24,8 @@ from xavatar.progress import Progress
 log = logging.getLogger(__name__)
 
 
-def _pred_files(pred: Path, takes) -> dict[str, list[Path]]:
+def pred_files(pred: Path, takes) -> dict[str, list[Path]]:
+    """The predicted meshes (``*_def.ply``) of each take, one per ground-truth frame."""
     out = {}
     for take in takes:
         folder = pred / take.name if (pred / take.name).is_dir() else pred
@@ -75,6 +76,23 @@ def _read_prediction(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
+def registration_vertices(take, frame: int, body) -> np.ndarray:
+    """The frame's registration (V, 3): its PLY, else the body model posed from the take's
+    registration parameters; a vertex count other than the body model's is an error."""
+    reg_file = take.registration_ply(frame)
+    if reg_file.exists():
+        reg = np.asarray(trimesh.load(reg_file, process=False).vertices)
+    else:  # pose the body model from the registration parameters
+        from xavatar.data.params import read_take_params
+
+        p = read_take_params(take, body)[take.frames.index(frame)]
+        with torch.no_grad():
+            reg = body(p).vertices[0].numpy()
+    if len(reg) != body.num_vertices:
+        raise DataError(f"{reg_file}: {len(reg)} vertices, the body model has {body.num_vertices}")
+    return reg
+
+
 def evaluate(
     pred: str | Path,
     gt: str | Path,
@@ -104,7 +122,7 @@ def evaluate(
         raise XAvatarError(f"--pred {pred} is not a folder")
     subject = Subject.open(gt)
     takes = subject.all_takes(split)
-    files = _pred_files(pred, takes)
+    files = pred_files(pred, takes)
     npz_path = None
     if json_path is not None:
         json_path, npz_path = _output_paths(Path(json_path), force)
@@ -118,19 +136,7 @@ def evaluate(
             pm = _read_prediction(path)
             scan = read_scan_pkl(take.mesh_file(frame))
             gm = trimesh.Trimesh(scan.vertices, scan.faces)
-            reg_file = take.registration_ply(frame)
-            if reg_file.exists():
-                reg = np.asarray(trimesh.load(reg_file, process=False).vertices)
-            else:  # pose the body model from the registration parameters
-                from xavatar.data.params import read_take_params
-
-                p = read_take_params(take, body)[take.frames.index(frame)]
-                with torch.no_grad():
-                    reg = body(p).vertices[0].numpy()
-            if len(reg) != len(labels):
-                raise DataError(
-                    f"{reg_file}: {len(reg)} vertices, the body model has {len(labels)}"
-                )
+            reg = registration_vertices(take, frame, body)
             m = frame_metrics(pm, gm, reg, labels, samples=samples, seed=frame)
             if views:
                 atlas = take.atlas_file(frame)

@@ -68,14 +68,24 @@ def bbox_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / (vol(a) + vol(b) - inter))
 
 
+#: Padding (m) of a part's region box in the volumetric IoU.
+REGION_PAD = 0.02
+
+
+def region_box(region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lo, hi) a part's volumetric IoU samples: its registration vertices (N, 3)'
+    bounding box padded by REGION_PAD."""
+    return region.min(0) - REGION_PAD, region.max(0) + REGION_PAD
+
+
 def volume_iou(pred: trimesh.Trimesh, gt: trimesh.Trimesh, region: np.ndarray | None, count: int,
                rng) -> float:  # fmt: skip
     """Volumetric IoU from ``count`` uniform points in the union bbox (of ``region`` points if
-    given, padded 2 cm)."""
+    given: :func:`region_box`)."""
     if region is not None:
         if len(region) == 0:
             return float("nan")
-        lo, hi = region.min(0) - 0.02, region.max(0) + 0.02
+        lo, hi = region_box(region)
     else:
         lo = np.minimum(pred.bounds[0], gt.bounds[0])
         hi = np.maximum(pred.bounds[1], gt.bounds[1])
